@@ -1,0 +1,42 @@
+"""Field layouts of the labelled ``std_msgs/Float64MultiArray`` messages (pure Python, no ROS).
+
+Every labelled array starts with the same three meta fields, so runs are reproducible and bags
+explain themselves:
+
+    data[0] = control period index (0-based minute of the case)
+    data[1] = iteration index within the period (1-based; 0 for per-period messages)
+    data[2] = sim time in seconds (the plant's /clock)
+
+``layout.dim[0]`` is labelled ``meta:period,iteration,stamp_s`` with size 3; each further
+``dim[i]`` names one block of values as ``<field>:<unit>`` with its size, in order, and
+``layout.data_offset`` is 0. A block that is indexed by node carries the node numbers in an
+``<field>_nodes`` block before it (node numbers are the 1-based numbers of config/feeder_ieee37.csv).
+
+This module is the single definition of those blocks; ``bess_msgs_py.messages`` turns them into
+typed dataclasses and back.
+"""
+
+from __future__ import annotations
+
+META_LABEL = "meta:period,iteration,stamp_s"
+META_SIZE = 3
+
+# topic (relative to the node namespace) -> ordered (block name, unit) of a labelled array.
+# "per node" blocks have a variable size given in the layout; scalar blocks have size 1.
+LAYOUTS: dict[str, tuple[tuple[str, str], ...]] = {
+    # plant -> everyone, every iteration: voltages at all nodes
+    "grid/bus_voltage": (("bus_voltage_nodes", "node"), ("bus_voltage_pu", "pu")),
+    # plant -> one zone's controller, every iteration: what that controller may measure
+    "grid/zone_measurement": (("zone_nodes", "node"), ("bus_voltage_pu", "pu"),
+                              ("p_base_pu", "pu"), ("q_base_pu", "pu")),
+    # controller -> plant and recorder: BESS setpoint plus the agent's convergence figures
+    "bess/setpoint": (("p_setpoint_pu", "pu"), ("q_setpoint_pu", "pu"),
+                      ("max_voltage_change_pu", "pu"), ("primal_residual_pu", "pu")),
+    # controller -> adjacent zones: nu - dT*kappa and rho at the zone's boundary nodes
+    "bess/multipliers": (("boundary_nodes", "node"), ("nu_effective", "pu"), ("rho", "pu")),
+    # plant -> recorder/analysis, once per period after the last iteration
+    "grid/period_summary": (("iterations", "count"), ("loss_eq13_pu", "pu"), ("loss_physical_pu", "pu"),
+                            ("regulation_cost_pu", "pu"), ("v_max_pu", "pu"), ("v_min_pu", "pu"),
+                            ("bess_nodes", "node"), ("p_applied_pu", "pu"), ("q_applied_pu", "pu"),
+                            ("soc", "fraction")),
+}

@@ -1,0 +1,138 @@
+"""The radial feeder as sparse operators (a network as data plus solvers over it).
+
+Indexing: node 0 is the root (slack, held at V0). Every other node ``k`` is fed by exactly one
+branch, also numbered ``k``; the reduced vectors used by the operators have length ``m = n - 1``
+and entry ``k - 1`` for node/branch ``k``. Nodes are in topological order (parent before child).
+
+With the reduced incidence matrix ``A`` (``A[k, k] = 1``, ``A[k, parent(k)] = -1``) the
+LinDistFlow relations of the paper, eqs. (8)-(10), read
+
+    A^T P_line = -p,   A V = V0 a - (D_r P_line + D_x Q_line)
+
+so ``V = V0 + R p + X q`` with ``R = A^-1 D_r A^-T``, ``X = A^-1 D_x A^-T``, and the inverses
+``R^-1 = A^T D_r^-1 A``, ``X^-1 = A^T D_x^-1 A`` are sparse weighted tree Laplacians.
+``p`` and ``q`` are net injections into the grid (generation minus load).
+No dense n-by-n matrix is ever formed; every solve is a triangular sparse solve, linear in n.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+
+from grid_sim_node.config import BusTable
+
+
+@dataclass
+class Feeder:
+    """Sparse operators of a radial feeder built from a :class:`BusTable`."""
+
+    buses: BusTable
+
+    def __post_init__(self) -> None:
+        parent = self.buses.parent
+        n = len(parent)
+        m = n - 1
+        rows = np.arange(m)
+        child = np.arange(1, n)
+        has_parent = parent[child] > 0
+        data = np.r_[np.ones(m), -np.ones(has_parent.sum())]
+        ii = np.r_[rows, rows[has_parent]]
+        jj = np.r_[rows, parent[child][has_parent] - 1]
+        self.incidence = sp.csc_matrix((data, (ii, jj)), shape=(m, m))
+        self._lu = splu(self.incidence, permc_spec="NATURAL", diag_pivot_thresh=0.0)
+        self.r = self.buses.r_pu[1:].copy()
+        self.x = self.buses.x_pu[1:].copy()
+        # parent index in reduced numbering, -1 where the parent is the root
+        self.parent_reduced = parent[1:] - 1
+
+    @property
+    def n_nodes(self) -> int:
+        return self.buses.n_nodes
+
+    @property
+    def m(self) -> int:
+        """Number of non-root nodes (= number of branches)."""
+        return self.buses.n_nodes - 1
+
+    # --- flows and voltages -------------------------------------------------------------------
+    def branch_flows(self, injection: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
+        """Flow on each branch towards its node: solve ``A^T F = -injection + extra``."""
+        rhs = -injection if extra is None else extra - injection
+        return self._lu.solve(np.ascontiguousarray(rhs, dtype=float), trans="T")
+
+    def path_sum(self, per_branch: np.ndarray) -> np.ndarray:
+        """Sum of a per-branch quantity along the path from the root to each node: ``A^-1 v``."""
+        return self._lu.solve(np.ascontiguousarray(per_branch, dtype=float))
+
+    def apply_r(self, p: np.ndarray) -> np.ndarray:
+        """``R p`` (the voltage rise from active injections ``p``) in linear time."""
+        return self.path_sum(-self.r * self.branch_flows(p))
+
+    def apply_x(self, q: np.ndarray) -> np.ndarray:
+        """``X q`` in linear time."""
+        return self.path_sum(-self.x * self.branch_flows(q))
+
+    def r_columns(self, nodes_reduced: np.ndarray) -> np.ndarray:
+        """Columns of R for the given reduced node indices, as an (m, k) array."""
+        return self._columns(self.r, nodes_reduced)
+
+    def x_columns(self, nodes_reduced: np.ndarray) -> np.ndarray:
+        """Columns of X for the given reduced node indices, as an (m, k) array."""
+        return self._columns(self.x, nodes_reduced)
+
+    def _columns(self, d: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        unit = np.zeros((self.m, len(cols)))
+        unit[cols, np.arange(len(cols))] = 1.0
+        flows = self._lu.solve(unit, trans="T")
+        return self._lu.solve(d[:, None] * flows)
+
+    def path_resistance(self) -> np.ndarray:
+        """Diagonal of R: resistance of the path from the root to each node."""
+        return self.path_sum(self.r)
+
+    def path_reactance(self) -> np.ndarray:
+        """Diagonal of X: reactance of the path from the root to each node."""
+        return self.path_sum(self.x)
+
+    def laplacian(self, weight_per_branch: np.ndarray) -> sp.csr_matrix:
+        """Grounded tree Laplacian ``A^T diag(w) A``; ``w = 1/r`` gives ``R^-1``."""
+        a = self.incidence
+        return (a.T @ sp.diags(weight_per_branch) @ a).tocsr()
+
+    def neighbours(self) -> list[list[int]]:
+        """Adjacency lists in reduced numbering (the root excluded)."""
+        adj: list[list[int]] = [[] for _ in range(self.m)]
+        for k, p in enumerate(self.parent_reduced):
+            if p >= 0:
+                adj[k].append(int(p))
+                adj[int(p)].append(k)
+        return adj
+
+
+def synthetic_buses(n_nodes: int, seed: int = 0) -> BusTable:
+    """A random radial feeder of ``n_nodes`` nodes for scaling benchmarks.
+
+    Branch impedances are drawn from the IEEE 37 range and scaled down with the feeder size so
+    voltages stay plausible; parents are chosen among recent nodes, giving long laterals.
+    """
+    rng = np.random.default_rng(seed)
+    parent = np.empty(n_nodes, dtype=np.int64)
+    parent[0] = -1
+    for k in range(1, n_nodes):
+        parent[k] = rng.integers(max(0, k - 8), k)
+    scale = 37.0 / n_nodes
+    r = np.r_[0.0, rng.uniform(1e-3, 1e-2, n_nodes - 1) * scale]
+    x = np.r_[0.0, rng.uniform(5e-4, 5e-3, n_nodes - 1) * scale]
+    p_load = np.r_[0.0, rng.uniform(0.0, 0.15, n_nodes - 1) * scale]
+    return BusTable(
+        ieee_bus=tuple(f"s{k}" for k in range(n_nodes)),
+        parent=parent,
+        r_pu=r,
+        x_pu=x,
+        p_load_peak_pu=p_load,
+        q_load_peak_pu=0.5 * p_load,
+    )

@@ -1,0 +1,64 @@
+"""The simulated plant: feeder power flow plus the BESS fleet, stepped one control period at a time."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from grid_sim_node.battery import LimitedSetpoints, advance_energy, limit_setpoints
+from grid_sim_node.config import SystemConfig
+from grid_sim_node.feeder import Feeder
+from grid_sim_node.powerflow import SOLVERS, PowerFlowResult
+
+PLANT_MODELS = tuple(SOLVERS)
+
+
+@dataclass(frozen=True)
+class PlantMeasurement:
+    """What the plant reports for one set of BESS setpoints."""
+
+    flow: PowerFlowResult
+    applied: LimitedSetpoints
+
+    @property
+    def voltage_pu(self) -> np.ndarray:
+        return self.flow.voltage_pu
+
+
+class Plant:
+    """Feeder + BESS fleet. ``measure`` is a power flow for given setpoints; ``advance`` ends a period."""
+
+    def __init__(self, cfg: SystemConfig, feeder: Feeder, model: str = "lindistflow", soc_initial: float = 0.5) -> None:
+        if model not in SOLVERS:
+            raise ValueError(f"plant model '{model}' unknown; expected one of {PLANT_MODELS}")
+        self.cfg = cfg
+        self.feeder = feeder
+        self.model = model
+        self._solve = SOLVERS[model]
+        self.bess_index = np.asarray(cfg.bess.nodes) - 2
+        self.energy_puh = soc_initial * cfg.bess.energy_capacity_puh
+        self.p_base = np.zeros(feeder.m)
+        self.q_base = np.zeros(feeder.m)
+
+    @property
+    def soc(self) -> np.ndarray:
+        return self.energy_puh / self.cfg.bess.energy_capacity_puh
+
+    def set_operating_point(self, p_base: np.ndarray, q_base: np.ndarray) -> None:
+        """PV and load of the current period (net injections without BESS)."""
+        self.p_base = np.asarray(p_base, dtype=float)
+        self.q_base = np.asarray(q_base, dtype=float)
+
+    def measure(self, p_cmd_pu: np.ndarray, q_cmd_pu: np.ndarray) -> PlantMeasurement:
+        """Apply setpoints through the inverter limits and solve the power flow."""
+        applied = limit_setpoints(self.cfg.bess, self.energy_puh, p_cmd_pu, q_cmd_pu, self.cfg.control.period_h)
+        p = self.p_base.copy()
+        q = self.q_base.copy()
+        np.add.at(p, self.bess_index, applied.p_pu)
+        np.add.at(q, self.bess_index, applied.q_pu)
+        return PlantMeasurement(self._solve(self.feeder, p, q, self.cfg.source_voltage_pu), applied)
+
+    def advance(self, applied: LimitedSetpoints) -> None:
+        """End the period: integrate the BESS energy with the applied active power (eq. 15)."""
+        self.energy_puh = advance_energy(self.energy_puh, applied.p_pu, self.cfg.control.period_h)

@@ -1,0 +1,83 @@
+"""Power flow of the radial feeder: LinDistFlow (eqs. 8-10) and full DistFlow (eqs. 5-7).
+
+Both take net injections into the grid at the non-root nodes (reduced vectors, see
+:mod:`grid_sim_node.feeder`) and the slack voltage, and return node voltages, branch flows and
+losses. DistFlow is solved by a backward/forward sweep; each sweep is two sparse triangular
+solves, so the cost is linear in the feeder size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from grid_sim_node.feeder import Feeder
+
+
+class PowerFlowError(RuntimeError):
+    """The nonlinear sweep did not converge (e.g. a load beyond the feeder's transfer limit)."""
+
+
+@dataclass(frozen=True)
+class PowerFlowResult:
+    """Steady state of the feeder for one set of injections (per unit)."""
+
+    voltage_pu: np.ndarray  # (n,) node voltage magnitudes, node 0 the root
+    p_branch_pu: np.ndarray  # (m,) active flow on each branch towards its node (sending end)
+    q_branch_pu: np.ndarray  # (m,) reactive flow on each branch
+    loss_eq13_pu: float  # the paper's eq. (13): sum r P^2 + x Q^2 (V ~ 1)
+    loss_physical_pu: float  # sum r (P^2 + Q^2) / V_sending^2
+    sweeps: int
+
+
+def _losses(feeder: Feeder, p_branch: np.ndarray, q_branch: np.ndarray, v_sending: np.ndarray) -> tuple[float, float]:
+    eq13 = float(feeder.r @ p_branch**2 + feeder.x @ q_branch**2)
+    physical = float(feeder.r @ ((p_branch**2 + q_branch**2) / v_sending**2))
+    return eq13, physical
+
+
+def lindistflow(feeder: Feeder, p_inj: np.ndarray, q_inj: np.ndarray, v0: float) -> PowerFlowResult:
+    """LinDistFlow: lossless flows, ``V_parent - V_node = r P + x Q``."""
+    p_branch = feeder.branch_flows(p_inj)
+    q_branch = feeder.branch_flows(q_inj)
+    v = v0 - feeder.path_sum(feeder.r * p_branch + feeder.x * q_branch)
+    voltage = np.r_[v0, v]
+    v_sending = voltage[feeder.parent_reduced + 1]
+    eq13, physical = _losses(feeder, p_branch, q_branch, v_sending)
+    return PowerFlowResult(voltage, p_branch, q_branch, eq13, physical, 1)
+
+
+def distflow(feeder: Feeder, p_inj: np.ndarray, q_inj: np.ndarray, v0: float,
+             tol_pu: float = 1e-10, max_sweeps: int = 100) -> PowerFlowResult:
+    """Full DistFlow branch-flow model by backward/forward sweep to ``tol_pu`` in voltage.
+
+    Backward: ``A^T P = -p + r l`` (eq. 5), ``A^T Q = -q + x l`` (eq. 6) with the squared current
+    ``l = (P^2 + Q^2) / V_sending^2`` of the previous sweep. Forward: squared voltages
+    ``V_node^2 = V_sending^2 - 2 (r P + x Q) + (r^2 + x^2) l`` (eq. 7).
+    """
+    r, x = feeder.r, feeder.x
+    voltage = np.full(feeder.n_nodes, float(v0))
+    current_sq = np.zeros(feeder.m)
+    for sweep in range(1, max_sweeps + 1):
+        p_branch = feeder.branch_flows(p_inj, r * current_sq)
+        q_branch = feeder.branch_flows(q_inj, x * current_sq)
+        v_sending = voltage[feeder.parent_reduced + 1]
+        current_sq = (p_branch**2 + q_branch**2) / v_sending**2
+        drop = 2.0 * (r * p_branch + x * q_branch) - (r**2 + x**2) * current_sq
+        v_sq = v0**2 - feeder.path_sum(drop)
+        if np.any(v_sq <= 0):
+            raise PowerFlowError("DistFlow sweep diverged: a squared voltage became non-positive")
+        new_voltage = np.r_[v0, np.sqrt(v_sq)]
+        change = np.max(np.abs(new_voltage - voltage))
+        voltage = new_voltage
+        if change < tol_pu:
+            p_branch = feeder.branch_flows(p_inj, r * current_sq)
+            q_branch = feeder.branch_flows(q_inj, x * current_sq)
+            v_sending = voltage[feeder.parent_reduced + 1]
+            eq13, physical = _losses(feeder, p_branch, q_branch, v_sending)
+            return PowerFlowResult(voltage, p_branch, q_branch, eq13, physical, sweep)
+    raise PowerFlowError(f"DistFlow sweep did not reach {tol_pu:g} p.u. in {max_sweeps} sweeps")
+
+
+SOLVERS = {"lindistflow": lindistflow, "distflow": distflow}
