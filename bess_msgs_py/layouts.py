@@ -28,7 +28,10 @@ LAYOUTS: dict[str, tuple[tuple[str, str], ...]] = {
     "grid/bus_voltage": (("bus_voltage_nodes", "node"), ("bus_voltage_pu", "pu")),
     # plant -> one zone's controller, every iteration: what that controller may measure
     "grid/zone_measurement": (("zone_nodes", "node"), ("bus_voltage_pu", "pu"),
-                              ("p_base_pu", "pu"), ("q_base_pu", "pu")),
+                              ("p_base_pu", "pu"), ("q_base_pu", "pu"), ("energy_puh", "puh")),
+    # plant -> centralised controller, every period: the full state it needs
+    "grid/state": (("state_nodes", "node"), ("p_base_pu", "pu"), ("q_base_pu", "pu"),
+                   ("bess_nodes", "node"), ("energy_puh", "puh")),
     # controller -> plant and recorder: BESS setpoint plus the agent's convergence figures
     "bess/setpoint": (("p_setpoint_pu", "pu"), ("q_setpoint_pu", "pu"),
                       ("max_voltage_change_pu", "pu"), ("primal_residual_pu", "pu")),
