@@ -13,7 +13,11 @@ where a lower bound is; stationarity reads ``H u + f + A^T y = 0``.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +50,23 @@ class QpData:
     constraints: sp.csc_matrix
     lower: np.ndarray
     upper: np.ndarray
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence the C library's own prints (OSQP writes 'Polishing not needed' to fd 1 even when quiet).
+
+    stdout carries the studies' JSON, so nothing else may reach it.
+    """
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 class CentralizedSolver:
@@ -94,7 +115,8 @@ class CentralizedSolver:
                              warm_starting=True, verbose=False)
         else:
             self._hard.update(q=data.linear, l=data.lower, u=data.upper)
-        result = self._hard.solve()
+        with _quiet_stdout():
+            result = self._hard.solve()
         status = result.info.status
         k = len(self.bess_index)
         if status in ("solved", "solved inaccurate"):
@@ -127,7 +149,8 @@ class CentralizedSolver:
         solver = osqp.OSQP()
         solver.setup(hessian, f, rows, lower, upper, eps_abs=1e-9, eps_rel=1e-9, max_iter=50000,
                      polishing=True, verbose=False)
-        return solver.solve()
+        with _quiet_stdout():
+            return solver.solve()
 
 
 def kkt_residuals(data: QpData, u: np.ndarray, y: np.ndarray) -> dict[str, float]:

@@ -38,7 +38,7 @@ zones:                                # one connected zone per BESS node, coveri
   33: [29, 30, 31, 32, 33, 34, 35, 36, 37]
 
 cost:
-  soc_weight_k: 1.5                   # K of eq. (23): W = K * R_bess (see docs/derivation.md)
+  soc_weight_k: 0.6                   # K of eq. (23): W = K * R_bess (see docs/derivation.md)
 
 control:
   period_s: 60.0                      # Table 1 control time step
@@ -46,10 +46,10 @@ control:
   stop_primal_residual_pu: 1.0e-3     # and the Lagrangian minimiser meets its equalities and bounds to this
   max_iterations: 300
   step_scale: 0.45                    # accelerated mode: fraction of the Jacobi / zone-block step
-  paper_step_theta: 0.01              # paper_exact mode: scalar step sizes of eqs. (43)-(50)
-  paper_step_eta: 0.01
-  paper_step_mu: 0.01
-  paper_step_kappa: 0.01
+  paper_step_theta: 1.0               # paper_exact mode: constant scalar steps of eqs. (43)-(50), the largest
+  paper_step_eta: 1.0e-4              # that keep plain ascent stable on this feeder (1 / max diag R^-1 ~ 4e-4)
+  paper_step_mu: 1.0e-4
+  paper_step_kappa: 1.0e-4
 
 profiles:
   file: profiles_1min.csv             # made by config/tools/make_profiles.py

@@ -1,0 +1,64 @@
+"""``make demo``: the paper's studies in-process, then over ROS 2 with every run recorded, then the report.
+
+1. in-process static and 24-hour studies (JSON summaries into ``out/``);
+2. the static and the 24-hour case over ROS 2 for distributed, centralised and no-BESS control,
+   each recorded to ``bags/<case>_<mode>/`` by ``bess_dist_ctrl.bringup``;
+3. ``bess_dist_ctrl.compare`` over those bags: ``out/report/report.html``.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from bess_dist_ctrl.study import day_study, static_study
+from grid_sim_node.config import load_system
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> int:
+    cfg = load_system()
+    out = ROOT / "out"
+    out.mkdir(exist_ok=True)
+    print("== in-process static study", flush=True)
+    static = static_study(cfg, "lindistflow", out / "static")
+    (out / "static_summary.json").write_text(json.dumps(static, indent=2))
+    for name in ("no_control", "centralized", "distributed", "paper_exact"):
+        e = static[name]
+        extra = f", {e['iterations']} iterations" if "iterations" in e else ""
+        print(f"  {name:>12}: Ploss {e['ploss_pu']:.5f} p.u., ratio {e['ratio']:.3f}, "
+              f"Vmax {e['vmax_pu']:.4f}, violations {100 * e['violation_fraction']:.1f}%{extra}")
+    print("== in-process 24-hour study", flush=True)
+    day = day_study(cfg, "lindistflow", out / "day")
+    (out / "day_summary.json").write_text(json.dumps(day, indent=2))
+    for name in ("no_bess", "centralized", "distributed"):
+        e = day[name]
+        print(f"  {name:>12}: {e['energy_loss_mwh']:.4f} MWh lost, {e['overvoltage_minutes']} min > 1.05 p.u., "
+              f"SoC {e['soc_min']:.2f}..{e['soc_max']:.2f}")
+    bags = []
+    for case in ("static", "day"):
+        for mode in ("distributed", "centralized", "none"):
+            bag = ROOT / "bags" / f"{case}_{mode}"
+            print(f"== ROS 2 run: {case} / {mode} -> {bag.relative_to(ROOT)}", flush=True)
+            cmd = [sys.executable, "-m", "bess_dist_ctrl.bringup", "--mode", mode, "--case", case,
+                   "--bag", str(bag), "--overwrite"]
+            done = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+            if done.returncode != 0:
+                print(f"bringup failed for {case}/{mode} (exit {done.returncode})", file=sys.stderr)
+                return done.returncode
+            print("  " + done.stdout.strip().splitlines()[-1])
+            bags.append(str(bag))
+    report = out / "report"
+    print("== comparison from the bags", flush=True)
+    done = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.compare", *bags, "--out", str(report)], cwd=ROOT)
+    if done.returncode != 0:
+        return done.returncode
+    print(f"report: {report / 'report.html'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
