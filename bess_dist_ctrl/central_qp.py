@@ -116,7 +116,7 @@ class CentralizedSolver:
         else:
             self._hard.update(q=data.linear, l=data.lower, u=data.upper)
         with _quiet_stdout():
-            result = self._hard.solve()
+            result = self._hard.solve(raise_error=False)
         status = result.info.status
         k = len(self.bess_index)
         if status in ("solved", "solved inaccurate"):
@@ -150,7 +150,7 @@ class CentralizedSolver:
         solver.setup(hessian, f, rows, lower, upper, eps_abs=1e-9, eps_rel=1e-9, max_iter=50000,
                      polishing=True, verbose=False)
         with _quiet_stdout():
-            return solver.solve()
+            return solver.solve(raise_error=False)
 
 
 def kkt_residuals(data: QpData, u: np.ndarray, y: np.ndarray) -> dict[str, float]:

@@ -106,7 +106,8 @@ class DistributedController:
                 res_max = max(res_max, res)
             if record:
                 history.append(IterationRecord(iteration, float(voltage.max()), float(voltage.min()),
-                                               measurement.flow.loss_eq13_pu, p_sp.copy(), q_sp.copy(), dv_max, res_max))
+                                               measurement.flow.loss_eq13_pu, p_sp.copy(), q_sp.copy(),
+                                               dv_max, res_max))
             if dv_max < stop_voltage_change_pu and res_max < stop_primal_residual_pu:
                 converged = True
                 break

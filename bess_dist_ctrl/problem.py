@@ -69,7 +69,8 @@ def period_problem(cfg: SystemConfig, p_base: np.ndarray, q_base: np.ndarray, en
     )
 
 
-def objective_terms(problem: PeriodProblem, loss_eq13_pu: float, r_bb: np.ndarray, p_bess: np.ndarray) -> tuple[float, float]:
+def objective_terms(problem: PeriodProblem, loss_eq13_pu: float, r_bb: np.ndarray,
+                    p_bess: np.ndarray) -> tuple[float, float]:
     """Return (regulation cost EF of eq. 23, total loss LS + EF) for given BESS active power."""
     w = problem.energy_gap + problem.period_h * np.asarray(p_bess)
     regulation = float(problem.k_weight * w @ r_bb @ w)

@@ -133,7 +133,7 @@ def _number(tree: Mapping[str, Any], path: str, file: Path, *, positive: bool = 
         raise ConfigError(file, path, f"expected a finite number, got {value!r}")
     if positive and value <= 0:
         raise ConfigError(file, path, f"expected a positive number, got {value!r}")
-    if low is not None and value < low or high is not None and value > high:
+    if (low is not None and value < low) or (high is not None and value > high):
         raise ConfigError(file, path, f"expected a number in [{low}, {high}], got {value!r}")
     return float(value)
 

@@ -1,0 +1,121 @@
+"""The derived feeder, its numbering, and refusal of bad configuration."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from grid_sim_node.config import CONFIG_DIR, ConfigError, load_system
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "feeders" / "ieee37"
+
+
+def test_feeder_has_37_buses_rooted_at_799_with_775_behind_xfm1(cfg):
+    assert cfg.buses.n_nodes == 37
+    assert cfg.buses.ieee_bus[0] == "799"
+    i775 = cfg.buses.ieee_bus.index("775")
+    assert cfg.buses.ieee_bus[cfg.buses.parent[i775]] == "709"
+    assert np.all(cfg.buses.parent[1:] < np.arange(1, 37))
+    assert cfg.buses.p_load_peak_pu.sum() == pytest.approx(2.457)
+    assert cfg.buses.q_load_peak_pu.sum() == pytest.approx(1.201)
+
+
+def test_paper_placement_of_pv_and_bess(cfg):
+    assert cfg.pv_nodes == (11, 12, 13, 14, 18, 19, 22, 23, 25, 29, 30, 32, 33, 35)
+    assert cfg.bess.nodes == (9, 10, 16, 21, 25, 27, 33)
+
+
+@pytest.mark.skipif(not SHARED.exists(), reason="shared/feeders/ieee37 not beside the checkout")
+def test_derivation_script_reproduces_the_shipped_table(tmp_path):
+    out = tmp_path / "feeder.csv"
+    subprocess.run([sys.executable, str(CONFIG_DIR / "tools" / "derive_feeder.py"), "--source", str(SHARED),
+                    "--out", str(out)], check=True, capture_output=True)
+    assert out.read_text() == (CONFIG_DIR / "feeder_ieee37.csv").read_text()
+
+
+def test_profiles_script_reproduces_the_shipped_profiles(tmp_path):
+    out = tmp_path / "profiles.csv"
+    subprocess.run([sys.executable, str(CONFIG_DIR / "tools" / "make_profiles.py"), "--out", str(out)],
+                   check=True, capture_output=True)
+    assert out.read_text() == (CONFIG_DIR / "profiles_1min.csv").read_text()
+
+
+def test_modified_feeder_has_about_30_percent_overvoltage_in_the_static_case(cfg):
+    from grid_sim_node.feeder import Feeder
+    from grid_sim_node.powerflow import lindistflow
+    from grid_sim_node.scenario import static_injections
+
+    v = lindistflow(Feeder(cfg.buses), *static_injections(cfg), cfg.source_voltage_pu).voltage_pu
+    assert 0.27 <= (v > 1.05).mean() <= 0.33
+
+
+def _copy_config(tmp_path: Path) -> Path:
+    for name in ("system.yaml", "feeder_ieee37.csv", "profiles_1min.csv"):
+        shutil.copy(CONFIG_DIR / name, tmp_path / name)
+    return tmp_path / "system.yaml"
+
+
+def _edit(path: Path, edit) -> None:
+    tree = yaml.safe_load(path.read_text())
+    edit(tree)
+    path.write_text(yaml.safe_dump(tree))
+
+
+@pytest.mark.parametrize(("edit", "field"), [
+    (lambda t: t["bess"].pop("p_max_mw"), "bess.p_max_mw"),
+    (lambda t: t["pv"].__setitem__("nodes", [11, 99]), "pv.nodes"),
+    (lambda t: t["bess"].__setitem__("nodes", [9, 10, 16, 21, 25, 27, 38]), "bess.nodes"),
+    (lambda t: t["zones"].__setitem__(9, [4, 5, 6, 9]), "zones"),                    # 7, 8 uncovered
+    (lambda t: t["zones"].__setitem__(33, [29, 30, 31, 33, 34, 35, 36, 37]), "zones"),  # 32 uncovered
+    (lambda t: (t["zones"].__setitem__(9, [4, 6, 9]), t["zones"][25].extend([5, 7, 8])), "zones.9"),
+    (lambda t: t["voltage_limits_pu"].__setitem__("lower", 1.1), "voltage_limits_pu"),
+])
+def test_bad_config_is_refused_naming_the_field(tmp_path, edit, field):
+    path = _copy_config(tmp_path)
+    _edit(path, edit)
+    with pytest.raises(ConfigError) as err:
+        load_system(path)
+    assert err.value.field.startswith(field)
+    assert str(path) in str(err.value)
+
+
+def test_negative_impedance_is_refused(tmp_path):
+    path = _copy_config(tmp_path)
+    table = tmp_path / "feeder_ieee37.csv"
+    lines = table.read_text().splitlines()
+    cells = lines[5].split(",")
+    cells[4] = "-0.001"
+    lines[5] = ",".join(cells)
+    table.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ConfigError) as err:
+        load_system(path)
+    assert "feeder_ieee37.csv" in str(err.value) and "r_pu" in err.value.field
+
+
+def test_profile_of_wrong_length_is_refused(tmp_path):
+    path = _copy_config(tmp_path)
+    prof = tmp_path / "profiles_1min.csv"
+    prof.write_text("\n".join(prof.read_text().splitlines()[:-10]) + "\n")
+    with pytest.raises(ConfigError) as err:
+        load_system(path)
+    assert "profiles_1min.csv" in str(err.value) and "1440" in str(err.value)
+
+
+def test_unknown_bus_in_bus_table_parent_is_refused(tmp_path):
+    path = _copy_config(tmp_path)
+    table = tmp_path / "feeder_ieee37.csv"
+    lines = table.read_text().splitlines()
+    cells = lines[10].split(",")
+    cells[2] = "40"
+    lines[10] = ",".join(cells)
+    table.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ConfigError) as err:
+        load_system(path)
+    assert "parent_node" in err.value.field

@@ -1,0 +1,74 @@
+"""LinDistFlow against the dense matrix form, DistFlow against its own equations (5)-(7)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from grid_sim_node.battery import advance_energy, limit_setpoints
+from grid_sim_node.feeder import Feeder, synthetic_buses
+from grid_sim_node.powerflow import distflow, lindistflow
+from grid_sim_node.scenario import static_injections
+
+
+def _dense_r_x(feeder: Feeder) -> tuple[np.ndarray, np.ndarray]:
+    a_inv = np.linalg.inv(feeder.incidence.toarray())
+    return a_inv @ np.diag(feeder.r) @ a_inv.T, a_inv @ np.diag(feeder.x) @ a_inv.T
+
+
+def test_lindistflow_equals_v0_plus_r_p_plus_x_q(cfg, feeder):
+    p, q = static_injections(cfg)
+    r, x = _dense_r_x(feeder)
+    res = lindistflow(feeder, p, q, 1.025)
+    np.testing.assert_allclose(res.voltage_pu[1:], 1.025 + r @ p + x @ q, atol=1e-13)
+    assert abs(res.loss_eq13_pu - (p @ r @ p + q @ x @ q)) < 1e-13  # eq. (21)
+    np.testing.assert_allclose(feeder.laplacian(1 / feeder.r).toarray(), np.linalg.inv(r), rtol=1e-9, atol=1e-6)
+
+
+def test_distflow_satisfies_branch_flow_equations(cfg, feeder):
+    p, q = static_injections(cfg)
+    res = distflow(feeder, p, q, 1.025)
+    v = res.voltage_pu
+    vs = v[feeder.parent_reduced + 1]
+    ell = (res.p_branch_pu**2 + res.q_branch_pu**2) / vs**2
+    children_p = np.zeros(feeder.m)
+    children_q = np.zeros(feeder.m)
+    has_parent = feeder.parent_reduced >= 0
+    np.add.at(children_p, feeder.parent_reduced[has_parent], res.p_branch_pu[has_parent])
+    np.add.at(children_q, feeder.parent_reduced[has_parent], res.q_branch_pu[has_parent])
+    # eqs. (5), (6): P - r l + p_inj = sum of children flows
+    np.testing.assert_allclose(res.p_branch_pu - feeder.r * ell + p, children_p, atol=1e-9)
+    np.testing.assert_allclose(res.q_branch_pu - feeder.x * ell + q, children_q, atol=1e-9)
+    # eq. (7)
+    lhs = vs**2 - v[1:] ** 2
+    rhs = 2 * (feeder.r * res.p_branch_pu + feeder.x * res.q_branch_pu) - (feeder.r**2 + feeder.x**2) * ell
+    np.testing.assert_allclose(lhs, rhs, atol=1e-9)
+    assert abs(res.loss_physical_pu - feeder.r @ ell) < 1e-12
+    lin = lindistflow(feeder, p, q, 1.025)
+    assert np.max(np.abs(lin.voltage_pu - v)) < 5e-3  # the linearisation error on this feeder
+
+
+def test_operators_are_linear_time_on_large_synthetic_feeders():
+    f = Feeder(synthetic_buses(5000, seed=1))
+    p = np.random.default_rng(0).normal(size=f.m) * 1e-3
+    v = lindistflow(f, p, 0.5 * p, 1.0).voltage_pu
+    assert v.shape == (5000,) and np.all(np.isfinite(v))
+    cols = f.r_columns(np.array([10, 4000]))
+    np.testing.assert_allclose(cols[:, 1], f.apply_r(np.eye(1, f.m, 4000).ravel()), atol=1e-15)
+
+
+def test_bess_sign_convention_and_inverter_limits(cfg):
+    spec = cfg.bess
+    k = len(spec.nodes)
+    energy = 0.5 * spec.energy_capacity_puh
+    # injection (discharge) lowers the energy: eq. (15) with injection-positive P
+    assert np.all(advance_energy(energy, np.full(k, 0.1), 1 / 60) < energy)
+    lim = limit_setpoints(spec, energy, np.full(k, 5.0), np.full(k, 5.0), 1 / 60)
+    assert np.all(lim.clipped)
+    np.testing.assert_allclose(lim.p_pu, spec.p_max_pu)
+    assert np.all(lim.p_pu**2 + lim.q_pu**2 <= spec.s_max_pu**2 + 1e-12)
+    # a nearly empty battery may not discharge below its SoC floor
+    low = spec.soc_min * spec.energy_capacity_puh + 1e-4
+    lim = limit_setpoints(spec, low, np.full(k, 0.2), np.zeros(k), 1 / 60)
+    assert np.all(advance_energy(low, lim.p_pu, 1 / 60) >= spec.soc_min * spec.energy_capacity_puh - 1e-12)
+    nan = limit_setpoints(spec, energy, np.full(k, np.nan), np.zeros(k), 1 / 60)
+    assert np.all(nan.clipped) and np.all(nan.p_pu == 0.0)
