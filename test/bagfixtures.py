@@ -90,7 +90,7 @@ class _BagWriter:
         self.write(topic, F64, labelled(period, iteration, stamp_s, blocks), t_ns, transient)
 
     def clock(self, t_ns: int, stamp_s: float) -> None:
-        time = TYPESTORE.types["builtin_interfaces/msg/Time"](sec=int(stamp_s), nanosec=int(round(stamp_s % 1 * 1e9)))
+        time = TYPESTORE.types["builtin_interfaces/msg/Time"](sec=int(stamp_s), nanosec=round(stamp_s % 1 * 1e9))
         self.write("clock", "rosgraph_msgs/msg/Clock", TYPESTORE.types["rosgraph_msgs/msg/Clock"](clock=time), t_ns)
 
     def battery(self, t_ns: int, stamp_s: float, node: int, soc: float, energy_puh: float) -> None:
@@ -115,7 +115,7 @@ def _recording_runner(cfg: SystemConfig, mode: str, soc_initial: float) -> tuple
     seen: list = []
     measure: Callable = runner.plant.measure
 
-    def recording(p: np.ndarray, q: np.ndarray):  # noqa: ANN202 - mirrors Plant.measure
+    def recording(p: np.ndarray, q: np.ndarray):
         m = measure(p, q)
         seen.append((m.voltage_pu.copy(), m.flow.loss_eq13_pu))
         return m
@@ -165,7 +165,8 @@ def _write_period(bag: _BagWriter, cfg: SystemConfig, period: int, t_ns: int, ou
              ("loss_physical_pu", "pu", outcome.measurement.flow.loss_physical_pu),
              ("regulation_cost_pu", "pu", outcome.regulation_cost_pu),
              ("v_max_pu", "pu", v.max()), ("v_min_pu", "pu", v.min()), ("bess_nodes", "node", bess_nodes),
-             ("p_applied_pu", "pu", outcome.p_pu), ("q_applied_pu", "pu", outcome.q_pu), ("soc", "fraction", soc_after)],
+             ("p_applied_pu", "pu", outcome.p_pu), ("q_applied_pu", "pu", outcome.q_pu),
+             ("soc", "fraction", soc_after)],
             transient=True)
     energy_after = soc_after * cfg.bess.energy_capacity_puh
     for z, node in enumerate(cfg.bess.nodes):

@@ -1,0 +1,208 @@
+"""Read a recorded run (a rosbag2 bag, sqlite3 or mcap) into typed per-run series.
+
+Labelled ``std_msgs/Float64MultiArray`` messages are parsed by their ``layout.dim`` labels
+(``meta:period,iteration,stamp_s`` then ``<field>:<unit>`` blocks, in any order), so this module
+does not depend on the ROS node code. Topics are matched by suffix, so namespaced runs
+(``/feeder_a/grid/period_summary``) read the same. A missing topic is reported in
+:attr:`RunData.missing`; an unreadable bag raises :class:`BagError` with a one-line message.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from bess_msgs_py.layouts import META_LABEL, META_SIZE
+
+SUMMARY = "grid/period_summary"
+BUS_VOLTAGE = "grid/bus_voltage"
+STATE = "grid/state"
+F64 = "std_msgs/msg/Float64MultiArray"
+BATTERY = "sensor_msgs/msg/BatteryState"
+_BESS_TOPIC = re.compile(r"(?:^|/)bess/node_(\d+)/")
+
+
+class BagError(RuntimeError):
+    """A bag cannot be read (missing, truncated or corrupt)."""
+
+
+@dataclass(frozen=True)
+class Labelled:
+    """One labelled array message: the meta fields and its named blocks."""
+
+    period: int
+    iteration: int
+    stamp_s: float
+    blocks: dict[str, np.ndarray]
+
+    def scalar(self, name: str) -> float:
+        return float(self.blocks[name][0])
+
+
+def parse_labelled(msg: object) -> Labelled:
+    """Split a Float64MultiArray into its labelled blocks; raise ValueError on a bad layout."""
+    layout = msg.layout  # type: ignore[attr-defined]
+    data = np.asarray(msg.data, dtype=float)  # type: ignore[attr-defined]
+    pos = int(layout.data_offset)
+    blocks: dict[str, np.ndarray] = {}
+    meta: np.ndarray | None = None
+    for dim in layout.dim:
+        size = int(dim.size)
+        values = data[pos:pos + size]
+        if values.size != size:
+            raise ValueError(f"block '{dim.label}' runs past the end of data ({data.size} values)")
+        pos += size
+        if dim.label == META_LABEL:
+            meta = values
+        else:
+            blocks[dim.label.split(":", 1)[0]] = values
+    if meta is None or meta.size != META_SIZE:
+        raise ValueError(f"no '{META_LABEL}' block of size {META_SIZE}")
+    return Labelled(int(meta[0]), int(meta[1]), float(meta[2]), blocks)
+
+
+def topic_matches(topic: str, suffix: str) -> bool:
+    """True if ``topic`` is ``suffix`` under any namespace."""
+    return topic.lstrip("/") == suffix or topic.endswith("/" + suffix)
+
+
+@dataclass
+class PeriodSeries:
+    """grid/period_summary, one row per period in period order."""
+
+    period: np.ndarray
+    iterations: np.ndarray
+    loss_eq13_pu: np.ndarray
+    loss_physical_pu: np.ndarray
+    regulation_cost_pu: np.ndarray
+    v_max_pu: np.ndarray
+    v_min_pu: np.ndarray
+    bess_nodes: np.ndarray  # (k,)
+    p_applied_pu: np.ndarray  # (T, k)
+    q_applied_pu: np.ndarray
+    soc: np.ndarray  # (T, k) after each period
+
+    @property
+    def n_periods(self) -> int:
+        return int(self.period.size)
+
+
+@dataclass
+class IterationSeries:
+    """grid/bus_voltage of one period, one row per iteration."""
+
+    period: int
+    iteration: np.ndarray
+    nodes: np.ndarray
+    voltage_pu: np.ndarray  # (N, n)
+    loss_eq13_pu: np.ndarray | None  # (N,) when the bag carries it per iteration
+
+
+@dataclass
+class RunData:
+    """Everything the analysis uses from one bag."""
+
+    name: str
+    path: Path
+    topics: list[str]
+    summary: PeriodSeries | None = None
+    iterations: IterationSeries | None = None  # of the first recorded period (the static case)
+    p_base_pu: np.ndarray | None = None  # (T, n-1) from grid/state
+    battery_soc: dict[int, np.ndarray] = field(default_factory=dict)  # BatteryState.percentage per node
+    missing: list[str] = field(default_factory=list)  # topic suffixes not in the bag
+
+    @property
+    def is_static(self) -> bool:
+        """A static-case run records exactly one control period."""
+        return self.summary is not None and self.summary.n_periods == 1
+
+    @property
+    def mode(self) -> str:
+        """The control mode, guessed from the run name (``<case>_<mode>``)."""
+        for mode in ("paper_exact", "centralized", "distributed", "none"):
+            if mode in self.name or (mode == "centralized" and "central" in self.name):
+                return mode
+        return "unknown"
+
+
+def _summary(rows: list[Labelled]) -> PeriodSeries:
+    rows = sorted(rows, key=lambda r: r.period)
+
+    def col(name: str) -> np.ndarray:
+        return np.array([r.scalar(name) for r in rows])
+
+    def mat(name: str) -> np.ndarray:
+        return np.array([r.blocks[name] for r in rows])
+
+    return PeriodSeries(np.array([r.period for r in rows]), col("iterations"),
+                        col("loss_eq13_pu"), col("loss_physical_pu"), col("regulation_cost_pu"), col("v_max_pu"),
+                        col("v_min_pu"), rows[0].blocks["bess_nodes"].astype(int), mat("p_applied_pu"),
+                        mat("q_applied_pu"), mat("soc"))
+
+
+def _iterations(rows: list[Labelled]) -> IterationSeries:
+    first = min(r.period for r in rows)
+    rows = sorted((r for r in rows if r.period == first), key=lambda r: r.iteration)
+    loss = (np.array([r.scalar("loss_eq13_pu") for r in rows])
+            if all("loss_eq13_pu" in r.blocks for r in rows) else None)
+    nodes = rows[0].blocks["bus_voltage_nodes"].astype(int)
+    return IterationSeries(first, np.array([r.iteration for r in rows]), nodes,
+                           np.array([r.blocks["bus_voltage_pu"] for r in rows]), loss)
+
+
+def read_run(path: Path | str) -> RunData:
+    """Read one bag directory (or file) into :class:`RunData`; raise :class:`BagError` if unreadable."""
+    path = Path(path)
+    name = (path.stem if path.is_file() else path.name) or str(path)
+    if not path.exists():
+        raise BagError(f"{path}: no such bag")
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    summary: list[Labelled] = []
+    voltages: list[Labelled] = []
+    states: list[Labelled] = []
+    battery: dict[int, list[tuple[int, float]]] = {}
+    try:
+        with AnyReader([path], default_typestore=typestore) as reader:
+            topics = sorted({c.topic for c in reader.connections})
+            wanted = [c for c in reader.connections
+                      if (c.msgtype == F64 and any(topic_matches(c.topic, s) for s in (SUMMARY, BUS_VOLTAGE, STATE)))
+                      or c.msgtype == BATTERY]
+            for conn, t_ns, raw in reader.messages(connections=wanted):
+                msg = reader.deserialize(raw, conn.msgtype)
+                if conn.msgtype == BATTERY:
+                    match = _BESS_TOPIC.search(conn.topic)
+                    node = int(match.group(1)) if match else len(battery) + 1
+                    battery.setdefault(node, []).append((t_ns, float(msg.percentage)))
+                    continue
+                rec = parse_labelled(msg)
+                if topic_matches(conn.topic, SUMMARY):
+                    summary.append(rec)
+                elif topic_matches(conn.topic, BUS_VOLTAGE):
+                    voltages.append(rec)
+                else:
+                    states.append(rec)
+    except BagError:
+        raise
+    except Exception as err:  # rosbags raises many types for truncated/corrupt storage
+        detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise BagError(f"{path}: cannot read bag ({type(err).__name__}: {detail})") from None
+    run = RunData(name, path, topics)
+    try:
+        if summary:
+            run.summary = _summary(summary)
+        if voltages:
+            run.iterations = _iterations(voltages)
+        if states:
+            run.p_base_pu = np.array([s.blocks["p_base_pu"] for s in sorted(states, key=lambda s: s.period)])
+    except (KeyError, IndexError, ValueError) as err:
+        raise BagError(f"{path}: a labelled message lacks the expected block {err}") from None
+    run.battery_soc = {n: np.array([v for _, v in sorted(rows)]) for n, rows in sorted(battery.items())}
+    for suffix, present in ((SUMMARY, summary), (BUS_VOLTAGE, voltages), (STATE, states)):
+        if not present:
+            run.missing.append(suffix)
+    return run

@@ -1,0 +1,288 @@
+"""The paper's figures as PNG files, drawn from recorded runs (and the static feeder/profile data).
+
+Each ``fig_*`` function takes the runs and the system configuration, writes one titled PNG with
+units on its axes, and returns its path; it raises :class:`SkippedFigureError` naming what was missing when
+the runs do not carry the data the figure needs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from bess_dist_ctrl.bag_reader import BUS_VOLTAGE, SUMMARY, RunData
+from grid_sim_node.config import SystemConfig
+
+
+class SkippedFigureError(Exception):
+    """A figure could not be drawn; the message names the missing topic or run."""
+
+
+@dataclass(frozen=True)
+class Figure:
+    """One written figure."""
+
+    key: str
+    title: str
+    path: Path
+
+
+def _save(fig: plt.Figure, out: Path, key: str, title: str) -> Figure:
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = out / f"{key}.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return Figure(key, title, path)
+
+
+def _day_runs(runs: Sequence[RunData], what: str) -> list[RunData]:
+    days = [r for r in runs if r.summary is not None and not r.is_static]
+    if not days:
+        raise SkippedFigureError(f"{what}: no 24-hour run with topic {SUMMARY}")
+    return days
+
+
+def _minutes(run: RunData) -> np.ndarray:
+    assert run.summary is not None
+    return run.summary.period.astype(float) / 60.0
+
+
+def _depths(parent: np.ndarray) -> np.ndarray:
+    depth = np.zeros(parent.size, dtype=int)
+    for i in range(parent.size):
+        j = i
+        while parent[j] >= 0:
+            depth[i] += 1
+            j = parent[j]
+    return depth
+
+
+def fig1_feeder(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 1: the feeder tree with the PV and BESS nodes (config/feeder_ieee37.csv, system.yaml)."""
+    parent = cfg.buses.parent
+    depth = _depths(parent)
+    x = np.zeros(parent.size)
+    children: dict[int, list[int]] = {}
+    for i, p in enumerate(parent):
+        children.setdefault(int(p), []).append(i)
+    counter = [0.0]
+
+    def place(i: int) -> None:  # leaves left to right, parents centred over their children
+        kids = children.get(i, [])
+        for k in kids:
+            place(k)
+        if kids:
+            x[i] = np.mean([x[k] for k in kids])
+        else:
+            x[i] = counter[0]
+            counter[0] += 1.0
+
+    place(0)
+    fig, ax = plt.subplots(figsize=(10, 6))
+    for i, p in enumerate(parent):
+        if p >= 0:
+            ax.plot([x[p], x[i]], [-depth[p], -depth[i]], color="0.6", lw=1)
+    ax.scatter(x, -depth, s=25, color="0.3", zorder=2, label="node")
+    pv = np.asarray(cfg.pv_nodes) - 1
+    bess = np.asarray(cfg.bess.nodes) - 1
+    ax.scatter(x[pv], -depth[pv], s=110, marker="s", facecolors="none", edgecolors="orange", lw=2, label="PV", zorder=3)
+    ax.scatter(x[bess], -depth[bess], s=70, marker="^", color="tab:blue", label="BESS", zorder=4)
+    for i in range(parent.size):
+        ax.annotate(str(i + 1), (x[i], -depth[i]), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_xlabel("lateral position (-)")
+    ax.set_ylabel("branches from the substation (-)")
+    ax.legend(loc="lower left")
+    return _save(fig, out, "fig01_feeder", "Fig. 1: modified IEEE 37-node feeder with PV and BESS nodes")
+
+
+def _profile(cfg: SystemConfig, out: Path, key: str, title: str, series: np.ndarray, label: str) -> Figure:
+    fig, ax = plt.subplots(figsize=(8, 4))
+    hours = np.arange(series.size) / 60.0
+    ax.plot(hours, series)
+    ax.set_xlabel("time of day (h)")
+    ax.set_ylabel(label)
+    ax.set_xlim(0, 24)
+    ax.grid(alpha=0.3)
+    return _save(fig, out, key, title)
+
+
+def fig2_pv(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 2: the PV generation profile (config/profiles_1min.csv) in MW per PV unit."""
+    mw = cfg.pv_fraction * cfg.pv_rating_pu * cfg.base_mva
+    return _profile(cfg, out, "fig02_pv_profile", "Fig. 2: PV generation profile", mw, "PV output per unit (MW)")
+
+
+def fig6_load(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 6: the feeder load profile (config/profiles_1min.csv) in MW."""
+    mw = cfg.load_fraction * float(cfg.buses.p_load_peak_pu.sum()) * cfg.base_mva
+    return _profile(cfg, out, "fig06_load_profile", "Fig. 6: total load profile", mw, "total active load (MW)")
+
+
+def _static_distributed(runs: Sequence[RunData], what: str) -> RunData:
+    cands = [r for r in runs if r.is_static and r.iterations is not None and r.iterations.iteration.size > 1]
+    if not cands:
+        raise SkippedFigureError(f"{what}: no static run with per-iteration topic {BUS_VOLTAGE}")
+    return next((r for r in cands if r.mode == "distributed"), cands[0])
+
+
+def fig3_voltage_convergence(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 3: max and min node voltage over the iterations of the static case."""
+    run = _static_distributed(runs, "Fig 3")
+    it = run.iterations
+    assert it is not None
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(it.iteration, it.voltage_pu.max(axis=1), label="max voltage")
+    ax.plot(it.iteration, it.voltage_pu.min(axis=1), label="min voltage")
+    ax.axhline(cfg.v_upper_pu, color="r", ls="--", lw=1, label="limits")
+    ax.axhline(cfg.v_lower_pu, color="r", ls="--", lw=1)
+    ax.set_xlabel("iteration (-)")
+    ax.set_ylabel("voltage (p.u.)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return _save(fig, out, "fig03_voltage_convergence", f"Fig. 3: voltage convergence, static case ({run.name})")
+
+
+def fig4_loss_convergence(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 4: network loss over the iterations of the static case (needs a per-iteration loss block)."""
+    run = _static_distributed(runs, "Fig 4")
+    it = run.iterations
+    assert it is not None
+    if it.loss_eq13_pu is None:
+        raise SkippedFigureError(f"Fig 4: run {run.name}: topic {BUS_VOLTAGE} carries no per-iteration "
+                                 "loss_eq13_pu block")
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(it.iteration, it.loss_eq13_pu * cfg.base_mva * 1000.0)
+    ax.set_xlabel("iteration (-)")
+    ax.set_ylabel("network loss, eq. (13) (kW)")
+    ax.grid(alpha=0.3)
+    return _save(fig, out, "fig04_loss_convergence", f"Fig. 4: loss convergence, static case ({run.name})")
+
+
+def fig5_node_voltages(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 5: every node's voltage at the last iteration of the static case, per run."""
+    static = [r for r in runs if r.is_static and r.iterations is not None]
+    if not static:
+        raise SkippedFigureError(f"Fig 5: no static run with topic {BUS_VOLTAGE}")
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for r in static:
+        assert r.iterations is not None
+        ax.plot(r.iterations.nodes, r.iterations.voltage_pu[-1], marker="o", ms=3, label=r.name)
+    ax.axhline(cfg.v_upper_pu, color="r", ls="--", lw=1)
+    ax.axhline(cfg.v_lower_pu, color="r", ls="--", lw=1)
+    ax.set_xlabel("node number (-)")
+    ax.set_ylabel("voltage (p.u.)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, out, "fig05_node_voltages", "Fig. 5: node voltages, static case (last iteration)")
+
+
+def _day_line(runs: Sequence[RunData], out: Path, key: str, title: str, ylabel: str,
+              series: Callable[[RunData], np.ndarray], limit: float | None = None) -> Figure:
+    days = _day_runs(runs, title.split(":")[0])
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for r in days:
+        ax.plot(_minutes(r), series(r), label=r.name)
+    if limit is not None:
+        ax.axhline(limit, color="r", ls="--", lw=1, label="limit")
+    ax.set_xlabel("time of day (h)")
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, out, key, title)
+
+
+def fig7_vmax(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 7: the daily maximum node voltage per period."""
+    return _day_line(runs, out, "fig07_daily_vmax", "Fig. 7: maximum node voltage over the day", "voltage (p.u.)",
+                     lambda r: r.summary.v_max_pu, cfg.v_upper_pu)  # type: ignore[union-attr]
+
+
+def fig8_vmin(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 8: the daily minimum node voltage per period."""
+    return _day_line(runs, out, "fig08_daily_vmin", "Fig. 8: minimum node voltage over the day", "voltage (p.u.)",
+                     lambda r: r.summary.v_min_pu, cfg.v_lower_pu)  # type: ignore[union-attr]
+
+
+def fig9_loss(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 9: the network loss (eq. 13) per period over the day."""
+    return _day_line(runs, out, "fig09_daily_loss", "Fig. 9: network loss over the day", "loss, eq. (13) (kW)",
+                     lambda r: r.summary.loss_eq13_pu * cfg.base_mva * 1000.0)  # type: ignore[union-attr]
+
+
+def _central_and_distributed(runs: Sequence[RunData], what: str) -> tuple[RunData, RunData]:
+    days = _day_runs(runs, what)
+    by_mode = {r.mode: r for r in days}
+    if "centralized" not in by_mode or "distributed" not in by_mode:
+        raise SkippedFigureError(f"{what}: needs a centralized and a distributed 24-hour run (have: "
+                      f"{', '.join(r.name for r in days)})")
+    return by_mode["centralized"], by_mode["distributed"]
+
+
+def _soc_figure(runs: Sequence[RunData], cfg: SystemConfig, out: Path, which: str) -> Figure:
+    numbers = {"centralized": ("fig10_soc_centralized", "Fig. 10: BESS SoC, centralised control"),
+               "distributed": ("fig11_soc_distributed", "Fig. 11: BESS SoC, distributed control"),
+               "difference": ("fig12_soc_difference", "Fig. 12: SoC difference, distributed - centralised")}
+    key, title = numbers[which]
+    central, dist = _central_and_distributed(runs, title.split(":")[0])
+    assert central.summary is not None and dist.summary is not None
+    n = min(central.summary.n_periods, dist.summary.n_periods)
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for z, node in enumerate(central.summary.bess_nodes):
+        c, d = central.summary.soc[:n, z], dist.summary.soc[:n, z]
+        y = {"centralized": c, "distributed": d, "difference": d - c}[which]
+        ax.plot(_minutes(central)[:n], 100.0 * y, label=f"BESS node {node}")
+    ax.set_xlabel("time of day (h)")
+    ax.set_ylabel("SoC difference (percentage points)" if which == "difference" else "SoC (%)")
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
+    return _save(fig, out, key, title)
+
+
+def fig10_soc_central(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 10: each BESS's SoC under centralised control."""
+    return _soc_figure(runs, cfg, out, "centralized")
+
+
+def fig11_soc_distributed(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 11: each BESS's SoC under distributed control."""
+    return _soc_figure(runs, cfg, out, "distributed")
+
+
+def fig12_soc_difference(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 12: the SoC difference between distributed and centralised control."""
+    return _soc_figure(runs, cfg, out, "difference")
+
+
+def fig13_energy_buffered(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
+    """Fig 13: energy buffered by the BESS fleet: cumulative charged energy (MWh) from p_applied."""
+    period_h = cfg.control.period_h
+    return _day_line(runs, out, "fig13_energy_buffered", "Fig. 13: energy buffered by the BESS fleet",
+                     "cumulative charged energy (MWh)",
+                     lambda r: np.cumsum(np.clip(-r.summary.p_applied_pu, 0, None).sum(axis=1))  # type: ignore
+                     * period_h * cfg.base_mva)
+
+
+FIGURES: tuple[Callable[[Sequence[RunData], SystemConfig, Path], Figure], ...] = (
+    fig1_feeder, fig2_pv, fig3_voltage_convergence, fig4_loss_convergence, fig5_node_voltages, fig6_load,
+    fig7_vmax, fig8_vmin, fig9_loss, fig10_soc_central, fig11_soc_distributed, fig12_soc_difference,
+    fig13_energy_buffered)
+
+
+def make_all(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> tuple[list[Figure], list[str]]:
+    """Draw every figure that the runs allow; return the figures and one message per skipped figure."""
+    figures: list[Figure] = []
+    skipped: list[str] = []
+    for draw in FIGURES:
+        try:
+            figures.append(draw(runs, cfg, out))
+        except SkippedFigureError as why:
+            skipped.append(str(why))
+    return figures, skipped
