@@ -1,0 +1,207 @@
+"""Start a whole feeder as separate OS processes, run one case to its end, record it, stop cleanly.
+
+    python -m bess_dist_ctrl.bringup --mode distributed|centralized|none --case static|day \
+        --bag bags/NAME [--namespace /feeder_a] [--plant lindistflow|distflow] [--periods N]
+
+Processes: recorder, plant (``grid_sim``), and for ``distributed`` one ``bess_ctrl_<N>`` per BESS, for
+``centralized`` one ``central_ctrl``. Bringup itself is a small ROS node: it waits until the
+recorder's subscriptions are in the graph, drives configure/activate through each managed node's
+``change_state`` service (controllers first, the plant last: activating the plant starts the
+case), waits for the last ``grid/period_summary``, then stops every process with SIGINT (recorder
+last, so the bag closes after the final messages) and prints a one-line JSON summary on stdout.
+Ctrl-C does the same clean stop. The ROS environment (ROS_DOMAIN_ID, discovery range) is inherited;
+the clock is remapped into the namespace (``/clock:=<ns>/clock``) so two feeders do not cross-talk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import rclpy
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import Float64MultiArray
+
+from bess_msgs_py import topics
+from bess_msgs_py.messages import PeriodSummary
+from grid_sim_node.config import DEFAULT_SYSTEM_FILE, load_system
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS_DIR = ROOT / "config" / "ros"
+
+
+def node_command(module: str, name: str, namespace: str, params: dict[str, object], params_file: str) -> list[str]:
+    """The command line of one node process."""
+    cmd = [sys.executable, "-m", module, "--ros-args", "-r", f"__node:={name}",
+           "--params-file", str(PARAMS_DIR / params_file)]
+    if namespace:
+        cmd += ["-r", f"__ns:={namespace}", "-r", f"/clock:={namespace}/clock"]
+    for key, value in params.items():
+        cmd += ["-p", f"{key}:={value}"]
+    return cmd
+
+
+class Bringup:
+    """Owns the child processes and the small ROS node that drives them."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.ns = args.namespace.rstrip("/")
+        if self.ns and not self.ns.startswith("/"):
+            self.ns = "/" + self.ns
+        self.cfg = load_system(args.config)
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+        self.summaries: dict[int, PeriodSummary] = {}
+        full = 1 if args.case == "static" else 1440
+        self.n_periods = args.periods or full
+
+    def _spawn(self, module: str, name: str, params: dict[str, object], params_file: str) -> None:
+        base = {"config_file": self.args.config}
+        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        cmd = node_command(module, name, self.ns, {**base, **params}, params_file)
+        proc = subprocess.Popen(cmd, env=env, stdout=sys.stderr, stderr=sys.stderr, start_new_session=True)
+        self.procs.append((name, proc))
+
+    def start(self) -> list[str]:
+        """Spawn all processes; return the managed node names in activation order."""
+        a = self.args
+        self._spawn("bess_dist_ctrl.recorder", "recorder", {"bag": str(Path(a.bag).resolve())}, "recorder.yaml")
+        managed: list[str] = []
+        if a.mode == "distributed":
+            for b in self.cfg.bess.nodes:
+                self._spawn("bess_dist_ctrl", f"bess_ctrl_{b}", {"bess_node": b}, "controller.yaml")
+                managed.append(f"bess_ctrl_{b}")
+        elif a.mode == "centralized":
+            self._spawn("bess_dist_ctrl.centralized", "central_ctrl", {}, "centralized.yaml")
+            managed.append("central_ctrl")
+        self._spawn("grid_sim_node", "grid_sim", {"case": a.case, "mode": a.mode, "plant_model": a.plant,
+                                                  "periods": a.periods}, "grid_sim.yaml")
+        managed.append("grid_sim")
+        return managed
+
+    def _check_children(self) -> None:
+        for name, proc in self.procs:
+            if proc.poll() is not None:
+                raise RuntimeError(f"process {name} exited early with code {proc.returncode}")
+
+    def _spin_until(self, node: Node, done, timeout_s: float, what: str) -> None:
+        end = time.monotonic() + timeout_s
+        while not done():
+            if time.monotonic() > end:
+                raise TimeoutError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+            self._check_children()
+            rclpy.spin_once(node, timeout_sec=0.05)
+
+    def change_state(self, node: Node, target: str, transition: int) -> None:
+        client = node.create_client(ChangeState, f"{self.ns}/{target}/change_state")
+        self._spin_until(node, lambda: client.service_is_ready(), 30.0, f"{target}/change_state")
+        future = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
+        self._spin_until(node, future.done, 30.0, f"{target} transition {transition}")
+        if not future.result().success:
+            raise RuntimeError(f"{target}: transition {transition} failed (see its log for the reason)")
+        node.destroy_client(client)
+
+    def _recorder_ready(self, node: Node) -> bool:
+        try:
+            subs = node.get_subscriber_names_and_types_by_node("recorder", self.ns or "/")
+        except Exception:  # node not yet discovered
+            return False
+        names = {n for n, _ in subs}
+        return node.resolve_topic_name(topics.PERIOD_SUMMARY) in names and len(names) >= 4
+
+    def run(self) -> dict[str, object]:
+        node = rclpy.create_node("bringup", namespace=self.ns or None)
+        node.create_subscription(Float64MultiArray, topics.PERIOD_SUMMARY, self._on_summary, topics.ROUND_QOS)
+        t0 = time.monotonic()
+        try:
+            managed = self.start()
+            self._spin_until(node, lambda: self._recorder_ready(node), 60.0, "the recorder's subscriptions")
+            for name in managed:
+                self.change_state(node, name, Transition.TRANSITION_CONFIGURE)
+            for name in managed:
+                self.change_state(node, name, Transition.TRANSITION_ACTIVATE)
+            t_active = time.monotonic()
+            self._spin_until(node, lambda: len(self.summaries) >= self.n_periods, self.args.timeout,
+                             "the last period summary")
+            t_done = time.monotonic()
+            end = time.monotonic() + 0.5  # let the recorder drain the final messages
+            while time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=0.05)
+        finally:
+            codes = self.stop()
+            node.destroy_node()
+        iterations = [self.summaries[t].iterations for t in sorted(self.summaries)]
+        return {"mode": self.args.mode, "case": self.args.case, "namespace": self.ns, "bag": str(self.args.bag),
+                "periods": len(self.summaries), "iterations_total": int(sum(iterations)),
+                "iterations_max": int(max(iterations, default=0)),
+                "startup_s": round(t_active - t0, 3), "run_s": round(t_done - t_active, 3), "exit_codes": codes}
+
+    def _on_summary(self, msg: Float64MultiArray) -> None:
+        s = PeriodSummary.from_msg(msg, topics.PERIOD_SUMMARY)
+        self.summaries[s.period] = s
+
+    def stop(self) -> dict[str, int | None]:
+        """SIGINT every child (recorder last) and wait; kill only what does not stop within 10 s."""
+        codes: dict[str, int | None] = {}
+        ordered = [p for p in self.procs if p[0] != "recorder"] + [p for p in self.procs if p[0] == "recorder"]
+        for group in (ordered[:-1], ordered[-1:]):
+            for _, proc in group:
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGINT)
+            for name, proc in group:
+                try:
+                    codes[name] = proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    codes[name] = proc.wait()
+        return codes
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mode", choices=("distributed", "centralized", "none"), required=True)
+    ap.add_argument("--case", choices=("static", "day"), required=True)
+    ap.add_argument("--bag", required=True, help="output bag directory (must not exist)")
+    ap.add_argument("--namespace", default="")
+    ap.add_argument("--plant", choices=("lindistflow", "distflow"), default="lindistflow")
+    ap.add_argument("--periods", type=int, default=0, help="run only the first N periods (0 = whole case)")
+    ap.add_argument("--config", default=str(DEFAULT_SYSTEM_FILE))
+    ap.add_argument("--timeout", type=float, default=3600.0, help="seconds to wait for the case to finish")
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if Path(args.bag).exists():
+        print(f"bringup: bag {args.bag} exists already", file=sys.stderr)
+        return 2
+    Path(args.bag).parent.mkdir(parents=True, exist_ok=True)
+    rclpy.init(args=["--ros-args"], signal_handler_options=SignalHandlerOptions.NO)
+    bringup = Bringup(args)
+    try:
+        summary = bringup.run()
+    except KeyboardInterrupt:
+        print("bringup: interrupted; processes stopped, bag closed", file=sys.stderr)
+        return 130
+    except (RuntimeError, TimeoutError) as err:
+        print(f"bringup: {err}", file=sys.stderr)
+        return 1
+    finally:
+        rclpy.try_shutdown()
+    print(json.dumps(summary), flush=True)
+    ok = all(c == 0 for c in summary["exit_codes"].values())
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,293 @@
+"""Typed views of the labelled ``std_msgs/Float64MultiArray`` messages of :mod:`bess_msgs_py.layouts`.
+
+Each dataclass has ``to_msg()`` and ``from_msg(msg, ...)``. Decoding validates the message and raises
+:class:`MessageRejected` (topic + reason) on: wrong labels or block sizes, wrong data length, NaN
+(``+inf`` is allowed only in the convergence figures of a setpoint, meaning "no dual update yet"),
+unknown node or BESS numbers. :func:`check_fresh` rejects stale (period, iteration) keys. Nodes
+count rejections and report them in diagnostics; they never act on a rejected message.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from bess_msgs_py.layouts import LAYOUTS, META_LABEL, META_SIZE
+
+
+class MessageRejected(ValueError):  # noqa: N818 - the name the brief and callers use
+    """A message failed validation; it must be counted and ignored."""
+
+    def __init__(self, topic: str, reason: str) -> None:
+        super().__init__(f"{topic}: {reason}")
+        self.topic = topic
+        self.reason = reason
+
+
+def _ros_types() -> tuple[type, type]:
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+    return Float64MultiArray, MultiArrayDimension
+
+
+def encode(layout: str, period: int, iteration: int, stamp_s: float, blocks: Sequence[Sequence[float] | float]):
+    """Build a labelled Float64MultiArray for ``layout`` from its blocks, in layout order."""
+    float_array, dimension = _ros_types()
+    names = LAYOUTS[layout]
+    if len(blocks) != len(names):
+        raise ValueError(f"{layout}: expected {len(names)} blocks, got {len(blocks)}")
+    msg = float_array()
+    dims = [dimension(label=META_LABEL, size=META_SIZE, stride=META_SIZE)]
+    data = [float(period), float(iteration), float(stamp_s)]
+    for (name, unit), block in zip(names, blocks, strict=True):
+        values = np.atleast_1d(np.asarray(block, dtype=float)).ravel()
+        dims.append(dimension(label=f"{name}:{unit}", size=len(values), stride=len(values)))
+        data.extend(values.tolist())
+    msg.layout.dim = dims
+    msg.layout.data_offset = 0
+    msg.data = data
+    return msg
+
+
+@dataclass(frozen=True)
+class Decoded:
+    period: int
+    iteration: int
+    stamp_s: float
+    blocks: dict[str, np.ndarray]
+
+
+def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> Decoded:
+    """Check a labelled array against ``layout`` and split it into blocks; raise :class:`MessageRejected`."""
+    names = LAYOUTS[layout]
+    dims = list(msg.layout.dim)
+    if len(dims) != len(names) + 1 or dims[0].label != META_LABEL or dims[0].size != META_SIZE:
+        raise MessageRejected(topic, f"layout does not match '{layout}'")
+    data = np.asarray(msg.data, dtype=float)
+    expected = sum(int(d.size) for d in dims)
+    if len(data) != expected or msg.layout.data_offset != 0:
+        raise MessageRejected(topic, f"wrong length: {len(data)} values for a layout of {expected}")
+    if np.isnan(data).any():
+        raise MessageRejected(topic, "contains NaN")
+    period, iteration, stamp = data[:3]
+    if not (period >= 0 and iteration >= 0 and period == int(period) and iteration == int(iteration)
+            and math.isfinite(stamp)):
+        raise MessageRejected(topic, "bad meta (period, iteration, stamp)")
+    blocks: dict[str, np.ndarray] = {}
+    pos = META_SIZE
+    allow = set(allow_inf)
+    for (name, unit), dim in zip(names, dims[1:], strict=True):
+        if dim.label != f"{name}:{unit}":
+            raise MessageRejected(topic, f"block '{dim.label}' where '{name}:{unit}' was expected")
+        values = data[pos:pos + int(dim.size)]
+        if name not in allow and not np.isfinite(values).all():
+            raise MessageRejected(topic, f"block '{name}' is not finite")
+        blocks[name] = values
+        pos += int(dim.size)
+    return Decoded(int(period), int(iteration), float(stamp), blocks)
+
+
+def _nodes(values: np.ndarray, topic: str, valid: set[int] | None, what: str = "node") -> list[int]:
+    nodes = [int(v) for v in values]
+    if any(n != v for n, v in zip(nodes, values, strict=True)):
+        raise MessageRejected(topic, f"{what} numbers must be integers")
+    if valid is not None and not set(nodes) <= valid:
+        raise MessageRejected(topic, f"unknown {what} {sorted(set(nodes) - valid)}")
+    return nodes
+
+
+def _same_size(topic: str, n: int, **blocks: np.ndarray) -> None:
+    for name, b in blocks.items():
+        if len(b) != n:
+            raise MessageRejected(topic, f"block '{name}' has {len(b)} values, expected {n}")
+
+
+def check_fresh(topic: str, key: tuple[int, int], current: tuple[int, int]) -> None:
+    """Reject a message whose (period, iteration) is older than ``current``."""
+    if key < current:
+        raise MessageRejected(topic, f"stale: (period, iteration) {key} is older than {current}")
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """bess/setpoint: one BESS's setpoint and the figures of the dual update before it.
+
+    ``max_voltage_change_pu``/``primal_residual_pu`` are what ``ZoneAgent.update`` returned in the
+    previous iteration (``+inf`` before the first update of a period; 0 for the centralised node).
+    """
+
+    period: int
+    iteration: int
+    stamp_s: float
+    p_setpoint_pu: float
+    q_setpoint_pu: float
+    max_voltage_change_pu: float
+    primal_residual_pu: float
+
+    def to_msg(self):
+        return encode("bess/setpoint", self.period, self.iteration, self.stamp_s,
+                      [self.p_setpoint_pu, self.q_setpoint_pu, self.max_voltage_change_pu, self.primal_residual_pu])
+
+    @classmethod
+    def from_msg(cls, msg, topic: str) -> Setpoint:
+        d = decode("bess/setpoint", msg, topic, allow_inf=("max_voltage_change_pu", "primal_residual_pu"))
+        b = d.blocks
+        _same_size(topic, 1, **b)
+        if b["max_voltage_change_pu"][0] < 0 or b["primal_residual_pu"][0] < 0:
+            raise MessageRejected(topic, "negative convergence figure")
+        return cls(d.period, d.iteration, d.stamp_s, float(b["p_setpoint_pu"][0]), float(b["q_setpoint_pu"][0]),
+                   float(b["max_voltage_change_pu"][0]), float(b["primal_residual_pu"][0]))
+
+
+@dataclass(frozen=True)
+class Multipliers:
+    """bess/multipliers: ``nu - dT kappa`` and ``rho`` at a zone's boundary nodes."""
+
+    period: int
+    iteration: int
+    stamp_s: float
+    boundary_nodes: list[int]
+    nu_effective: np.ndarray
+    rho: np.ndarray
+
+    def to_msg(self):
+        return encode("bess/multipliers", self.period, self.iteration, self.stamp_s,
+                      [self.boundary_nodes, self.nu_effective, self.rho])
+
+    @classmethod
+    def from_msg(cls, msg, topic: str, valid_nodes: set[int] | None = None) -> Multipliers:
+        d = decode("bess/multipliers", msg, topic)
+        b = d.blocks
+        nodes = _nodes(b["boundary_nodes"], topic, valid_nodes)
+        _same_size(topic, len(nodes), nu_effective=b["nu_effective"], rho=b["rho"])
+        return cls(d.period, d.iteration, d.stamp_s, nodes, b["nu_effective"].copy(), b["rho"].copy())
+
+    def packet(self) -> tuple[list[int], np.ndarray]:
+        """The (boundary node numbers, values (2, nb)) packet ``ZoneAgent.remote_from_packets`` reads."""
+        return self.boundary_nodes, np.vstack([self.nu_effective, self.rho])
+
+
+@dataclass(frozen=True)
+class ZoneMeasurement:
+    """grid/zone_measurement: what one zone controller measures (its non-root nodes only).
+
+    Iteration 0 starts a period (voltages are those without BESS action); iteration k >= 1 carries
+    the voltages measured with the setpoints of iteration k.
+    """
+
+    period: int
+    iteration: int
+    stamp_s: float
+    zone_nodes: list[int]
+    bus_voltage_pu: np.ndarray
+    p_base_pu: np.ndarray
+    q_base_pu: np.ndarray
+    energy_puh: float
+
+    def to_msg(self):
+        return encode("grid/zone_measurement", self.period, self.iteration, self.stamp_s,
+                      [self.zone_nodes, self.bus_voltage_pu, self.p_base_pu, self.q_base_pu, self.energy_puh])
+
+    @classmethod
+    def from_msg(cls, msg, topic: str, valid_nodes: set[int] | None = None) -> ZoneMeasurement:
+        d = decode("grid/zone_measurement", msg, topic)
+        b = d.blocks
+        nodes = _nodes(b["zone_nodes"], topic, valid_nodes)
+        _same_size(topic, len(nodes), bus_voltage_pu=b["bus_voltage_pu"], p_base_pu=b["p_base_pu"],
+                   q_base_pu=b["q_base_pu"])
+        _same_size(topic, 1, energy_puh=b["energy_puh"])
+        if (b["bus_voltage_pu"] <= 0).any():
+            raise MessageRejected(topic, "non-positive voltage")
+        return cls(d.period, d.iteration, d.stamp_s, nodes, b["bus_voltage_pu"].copy(), b["p_base_pu"].copy(),
+                   b["q_base_pu"].copy(), float(b["energy_puh"][0]))
+
+
+@dataclass(frozen=True)
+class GridState:
+    """grid/state: the full period data the centralised controller needs (non-root nodes)."""
+
+    period: int
+    iteration: int
+    stamp_s: float
+    state_nodes: list[int]
+    p_base_pu: np.ndarray
+    q_base_pu: np.ndarray
+    bess_nodes: list[int]
+    energy_puh: np.ndarray
+
+    def to_msg(self):
+        return encode("grid/state", self.period, self.iteration, self.stamp_s,
+                      [self.state_nodes, self.p_base_pu, self.q_base_pu, self.bess_nodes, self.energy_puh])
+
+    @classmethod
+    def from_msg(cls, msg, topic: str, valid_nodes: set[int] | None = None,
+                 valid_bess: set[int] | None = None) -> GridState:
+        d = decode("grid/state", msg, topic)
+        b = d.blocks
+        nodes = _nodes(b["state_nodes"], topic, valid_nodes)
+        bess = _nodes(b["bess_nodes"], topic, valid_bess, "BESS node")
+        _same_size(topic, len(nodes), p_base_pu=b["p_base_pu"], q_base_pu=b["q_base_pu"])
+        _same_size(topic, len(bess), energy_puh=b["energy_puh"])
+        return cls(d.period, d.iteration, d.stamp_s, nodes, b["p_base_pu"].copy(), b["q_base_pu"].copy(), bess,
+                   b["energy_puh"].copy())
+
+
+@dataclass(frozen=True)
+class BusVoltage:
+    """grid/bus_voltage: every node voltage (node 1 = slack included)."""
+
+    period: int
+    iteration: int
+    stamp_s: float
+    bus_voltage_nodes: list[int]
+    bus_voltage_pu: np.ndarray
+
+    def to_msg(self):
+        return encode("grid/bus_voltage", self.period, self.iteration, self.stamp_s,
+                      [self.bus_voltage_nodes, self.bus_voltage_pu])
+
+    @classmethod
+    def from_msg(cls, msg, topic: str, valid_nodes: set[int] | None = None) -> BusVoltage:
+        d = decode("grid/bus_voltage", msg, topic)
+        nodes = _nodes(d.blocks["bus_voltage_nodes"], topic, valid_nodes)
+        _same_size(topic, len(nodes), bus_voltage_pu=d.blocks["bus_voltage_pu"])
+        return cls(d.period, d.iteration, d.stamp_s, nodes, d.blocks["bus_voltage_pu"].copy())
+
+
+@dataclass(frozen=True)
+class PeriodSummary:
+    """grid/period_summary: one period after its last iteration (applied P/Q, SoC after the period)."""
+
+    period: int
+    iteration: int
+    stamp_s: float
+    iterations: int
+    loss_eq13_pu: float
+    loss_physical_pu: float
+    regulation_cost_pu: float
+    v_max_pu: float
+    v_min_pu: float
+    bess_nodes: list[int]
+    p_applied_pu: np.ndarray
+    q_applied_pu: np.ndarray
+    soc: np.ndarray
+
+    def to_msg(self):
+        return encode("grid/period_summary", self.period, self.iteration, self.stamp_s,
+                      [self.iterations, self.loss_eq13_pu, self.loss_physical_pu, self.regulation_cost_pu,
+                       self.v_max_pu, self.v_min_pu, self.bess_nodes, self.p_applied_pu, self.q_applied_pu,
+                       self.soc])
+
+    @classmethod
+    def from_msg(cls, msg, topic: str, valid_bess: set[int] | None = None) -> PeriodSummary:
+        d = decode("grid/period_summary", msg, topic)
+        b = d.blocks
+        bess = _nodes(b["bess_nodes"], topic, valid_bess, "BESS node")
+        _same_size(topic, len(bess), p_applied_pu=b["p_applied_pu"], q_applied_pu=b["q_applied_pu"], soc=b["soc"])
+        s = {k: float(b[k][0]) for k in ("iterations", "loss_eq13_pu", "loss_physical_pu", "regulation_cost_pu",
+                                         "v_max_pu", "v_min_pu")}
+        return cls(d.period, d.iteration, d.stamp_s, int(s.pop("iterations")), **s, bess_nodes=bess,
+                   p_applied_pu=b["p_applied_pu"].copy(), q_applied_pu=b["q_applied_pu"].copy(), soc=b["soc"].copy())

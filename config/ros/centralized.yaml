@@ -1,0 +1,4 @@
+# Centralised controller (central_ctrl).
+/**:
+  ros__parameters:
+    use_sim_time: true

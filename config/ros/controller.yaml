@@ -1,0 +1,7 @@
+# Zone controller (bess_ctrl_<N>); bringup passes bess_node and config_file with -p.
+/**:
+  ros__parameters:
+    use_sim_time: true
+    bess_node: 0                # 1-based node number of this controller's BESS (required)
+    mode: distributed           # distributed (accelerated steps) | paper_exact
+    neighbour_timeout_s: 5.0    # steady-clock wait before using a silent neighbour's last packet

@@ -1,0 +1,9 @@
+# Plant node (grid_sim). bringup overrides case/mode/plant_model/periods from its command line.
+/**:
+  ros__parameters:
+    use_sim_time: true          # the plant publishes /clock; its own clock follows it
+    case: static                # static | day
+    mode: distributed           # none | centralized | distributed (which controllers answer)
+    plant_model: lindistflow    # lindistflow | distflow
+    periods: 0                  # 0 = the whole case
+    expected_recorders: 1       # subscribers (besides controllers) to wait for before period 0

@@ -1,0 +1,5 @@
+# Bag recorder; bringup passes bag:=<dir>.
+/**:
+  ros__parameters:
+    use_sim_time: true
+    bag: ""

@@ -1,0 +1,7 @@
+"""``python -m grid_sim_node --ros-args ...``: run the plant node."""
+
+import sys
+
+from grid_sim_node.node import main
+
+sys.exit(main())
