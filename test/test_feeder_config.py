@@ -119,3 +119,9 @@ def test_unknown_bus_in_bus_table_parent_is_refused(tmp_path):
     with pytest.raises(ConfigError) as err:
         load_system(path)
     assert "parent_node" in err.value.field
+
+
+def test_zone_partition_is_the_derived_voronoi_partition():
+    done = subprocess.run([sys.executable, str(CONFIG_DIR / "tools" / "derive_zones.py"), "--check"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
