@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.rosbag2 import StoragePlugin, Writer
@@ -72,7 +73,7 @@ class RecorderNode(Node):
         for rel, (msgtype, is_round) in project_topics(list(cfg.bess.nodes)).items():
             self._add(self.resolve_topic_name(rel), msgtype, ROUND_RECORD_QOS if is_round else topics.RECORD_QOS)
         self._add(self.resolve_topic_name(topics.CLOCK), "rosgraph_msgs/msg/Clock", topics.RECORD_QOS)
-        self.create_timer(0.5, self._discover)
+        self.create_timer(0.5, self._discover, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _add(self, topic: str, msgtype: str, qos: QoSProfile) -> None:
         if topic in self.connections or msgtype not in self.typestore.fielddefs:

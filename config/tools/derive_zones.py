@@ -15,7 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from grid_sim_node.config import DEFAULT_SYSTEM_FILE, load_system  # noqa: E402
+from grid_sim_node.config import DEFAULT_SYSTEM_FILE, load_system
 
 
 def voronoi_zones(parent: list[int], bess_nodes: tuple[int, ...]) -> dict[int, list[int]]:
