@@ -1,0 +1,91 @@
+"""Message validation: round trips, and rejection of NaN, wrong length, unknown ids and stale rounds."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bess_msgs_py.messages import (
+    GridState,
+    MessageRejected,
+    Multipliers,
+    PeriodSummary,
+    Setpoint,
+    ZoneMeasurement,
+    check_fresh,
+)
+
+NODES = set(range(1, 38))
+
+
+def zone_msg(**over):
+    base = dict(period=3, iteration=2, stamp_s=180.002, zone_nodes=[4, 5, 9],
+                bus_voltage_pu=np.array([1.0, 1.01, 1.02]),
+                p_base_pu=np.array([-0.1, 0.0, 0.2]), q_base_pu=np.array([-0.05, 0.0, 0.0]), energy_puh=0.75)
+    base.update(over)
+    return ZoneMeasurement(**base).to_msg()
+
+
+def test_round_trips_are_exact():
+    sp = Setpoint(1, 4, 60.004, -0.2, 0.1421270212345678, math.inf, math.inf)
+    back = Setpoint.from_msg(sp.to_msg(), "bess/node_9/setpoint")
+    assert back == sp
+    z = ZoneMeasurement.from_msg(zone_msg(), "grid/zone_9/measurement", NODES)
+    assert z.zone_nodes == [4, 5, 9] and z.energy_puh == 0.75 and z.bus_voltage_pu[2] == 1.02
+    m = Multipliers(0, 1, 0.0, [8, 9], np.array([0.1, -0.2]), np.array([0.0, 3.0]))
+    mb = Multipliers.from_msg(m.to_msg(), "bess/node_9/multipliers", NODES)
+    nodes, values = mb.packet()
+    assert nodes == [8, 9] and values.shape == (2, 2) and values[1, 1] == 3.0
+    ps = PeriodSummary(0, 0, 0.1, 117, 0.01, 0.011, 0.002, 1.05, 1.0, [9, 10], np.array([-0.2, -0.2]),
+                       np.array([0.1, 0.2]), np.array([0.5, 0.5]))
+    assert PeriodSummary.from_msg(ps.to_msg(), "grid/period_summary", {9, 10}).iterations == 117
+    gs = GridState(0, 0, 0.0, [2, 3], np.array([0.1, 0.2]), np.array([0.0, 0.1]), [9], np.array([0.7]))
+    assert GridState.from_msg(gs.to_msg(), "grid/state", NODES, {9}).bess_nodes == [9]
+
+
+def test_nan_is_rejected_with_topic_and_reason():
+    msg = Setpoint(0, 1, 0.0, float("nan"), 0.0, 0.0, 0.0).to_msg()
+    with pytest.raises(MessageRejected) as err:
+        Setpoint.from_msg(msg, "bess/node_9/setpoint")
+    assert err.value.topic == "bess/node_9/setpoint" and "NaN" in err.value.reason
+
+
+def test_infinite_setpoint_is_rejected_but_infinite_figures_are_not():
+    with pytest.raises(MessageRejected, match="not finite"):
+        Setpoint.from_msg(Setpoint(0, 1, 0.0, math.inf, 0.0, 0.0, 0.0).to_msg(), "t")
+    Setpoint.from_msg(Setpoint(0, 1, 0.0, 0.0, 0.0, math.inf, math.inf).to_msg(), "t")
+
+
+def test_wrong_length_is_rejected():
+    msg = zone_msg()
+    msg.data = list(msg.data)[:-1]
+    with pytest.raises(MessageRejected, match="wrong length"):
+        ZoneMeasurement.from_msg(msg, "grid/zone_9/measurement", NODES)
+    short = zone_msg(bus_voltage_pu=np.array([1.0, 1.0]))
+    with pytest.raises(MessageRejected, match="bus_voltage_pu"):
+        ZoneMeasurement.from_msg(short, "grid/zone_9/measurement", NODES)
+
+
+def test_unknown_node_and_bess_are_rejected():
+    with pytest.raises(MessageRejected, match="unknown node"):
+        ZoneMeasurement.from_msg(zone_msg(zone_nodes=[4, 5, 99]), "grid/zone_9/measurement", NODES)
+    gs = GridState(0, 0, 0.0, [2], np.array([0.1]), np.array([0.0]), [11], np.array([0.7]))
+    with pytest.raises(MessageRejected, match="unknown BESS node"):
+        GridState.from_msg(gs.to_msg(), "grid/state", NODES, {9, 10})
+
+
+def test_wrong_layout_is_rejected():
+    msg = Setpoint(0, 1, 0.0, 0.0, 0.0, 0.0, 0.0).to_msg()
+    with pytest.raises(MessageRejected, match="layout"):
+        ZoneMeasurement.from_msg(msg, "grid/zone_9/measurement", NODES)
+
+
+def test_stale_round_is_rejected():
+    check_fresh("t", (3, 2), (3, 2))
+    check_fresh("t", (4, 0), (3, 9))
+    with pytest.raises(MessageRejected, match="stale"):
+        check_fresh("t", (3, 1), (3, 2))
+    with pytest.raises(MessageRejected, match="stale"):
+        check_fresh("t", (2, 50), (3, 0))

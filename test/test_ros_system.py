@@ -1,0 +1,196 @@
+"""The ROS 2 system as real processes: bringup runs, bags, equivalence with the in-process study, graph checks.
+
+Every test uses its own ROS_DOMAIN_ID and localhost-only discovery; bags go to tmp_path.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from ros_helpers import ROOT, read_bag, ros_env, run_bringup, start_bringup
+
+from bess_dist_ctrl.runs import run_static
+from bess_msgs_py.messages import PeriodSummary, Setpoint
+from grid_sim_node.battery import active_power_bounds
+from grid_sim_node.config import load_system
+
+TOL = 1e-9
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_system()
+
+
+def setpoints_by_iteration(bag_msgs: dict, prefix: str, bess_nodes) -> dict[int, dict[int, Setpoint]]:
+    """iteration -> BESS node -> setpoint of period 0."""
+    out: dict[int, dict[int, Setpoint]] = {}
+    for b in bess_nodes:
+        for msg in bag_msgs[f"{prefix}/bess/node_{b}/setpoint"]:
+            sp = Setpoint.from_msg(msg, "bag")
+            out.setdefault(sp.iteration, {})[b] = sp
+    return out
+
+
+def check_limits(cfg, bag_msgs: dict, prefix: str) -> None:
+    """No setpoint that left a controller exceeds the BESS limits of the static case."""
+    energy = cfg.static.soc_initial * cfg.bess.energy_capacity_puh
+    lower, upper = active_power_bounds(cfg.bess, energy, cfg.control.period_h)
+    for z, b in enumerate(cfg.bess.nodes):
+        for msg in bag_msgs[f"{prefix}/bess/node_{b}/setpoint"]:
+            sp = Setpoint.from_msg(msg, "bag")
+            assert lower[z] - 1e-12 <= sp.p_setpoint_pu <= upper[z] + 1e-12
+            assert abs(sp.q_setpoint_pu) <= cfg.bess.q_max_pu[z] + 1e-12
+
+
+def check_static_bag(cfg, bag, mode: str, prefix: str = "") -> None:
+    assert (bag / "metadata.yaml").is_file()
+    msgs = read_bag(bag)
+    for topic in (f"{prefix}/clock", f"{prefix}/diagnostics", f"{prefix}/grid/period_summary",
+                  f"{prefix}/grid/bus_voltage" if mode == "distributed" else f"{prefix}/grid/state"):
+        assert msgs.get(topic), f"{topic} missing from the bag"
+    ref = run_static(cfg, mode, record=True)
+    (summary_msg,) = msgs[f"{prefix}/grid/period_summary"]
+    summary = PeriodSummary.from_msg(summary_msg, "bag")
+    assert summary.iterations == ref.iterations
+    np.testing.assert_allclose(summary.p_applied_pu, ref.p_pu, rtol=0, atol=TOL)
+    np.testing.assert_allclose(summary.q_applied_pu, ref.q_pu, rtol=0, atol=TOL)
+    by_it = setpoints_by_iteration(msgs, prefix, cfg.bess.nodes)
+    last = by_it[ref.iterations]
+    np.testing.assert_allclose([last[b].p_setpoint_pu for b in cfg.bess.nodes], ref.p_pu, rtol=0, atol=TOL)
+    np.testing.assert_allclose([last[b].q_setpoint_pu for b in cfg.bess.nodes], ref.q_pu, rtol=0, atol=TOL)
+    if mode == "distributed":  # every iteration, not only the last, matches the in-process loop
+        for rec in ref.history:
+            got = by_it[rec.iteration]
+            np.testing.assert_allclose([got[b].p_setpoint_pu for b in cfg.bess.nodes], rec.p_setpoint_pu,
+                                       rtol=0, atol=TOL)
+            np.testing.assert_allclose([got[b].q_setpoint_pu for b in cfg.bess.nodes], rec.q_setpoint_pu,
+                                       rtol=0, atol=TOL)
+        # the figures carried by the setpoints after the last update meet the stop rule at every controller
+        after = by_it[ref.iterations + 1]
+        c = cfg.control
+        assert all(after[b].max_voltage_change_pu < c.stop_voltage_change_pu
+                   and after[b].primal_residual_pu < c.stop_primal_residual_pu for b in cfg.bess.nodes)
+    check_limits(cfg, msgs, prefix)
+    clock_s = [m.clock.sec + m.clock.nanosec * 1e-9 for m in msgs[f"{prefix}/clock"]]
+    assert clock_s == sorted(clock_s) and clock_s[0] == 0.0
+
+
+@pytest.mark.parametrize("mode", ["distributed", "centralized"])
+def test_static_case_matches_in_process_study(cfg, tmp_path, mode):
+    bag = tmp_path / f"static_{mode}"
+    summary = run_bringup(bag, mode)
+    assert summary["periods"] == 1
+    assert all(code == 0 for code in summary["exit_codes"].values()), summary
+    check_static_bag(cfg, bag, mode)
+
+
+def test_two_feeders_in_one_graph_do_not_cross_talk(cfg, tmp_path):
+    env = ros_env()
+    bag_a, bag_b = tmp_path / "a", tmp_path / "b"
+    proc_a = start_bringup(bag_a, "distributed", env=env, extra=["--namespace", "/feeder_a"])
+    proc_b = start_bringup(bag_b, "centralized", env=env, extra=["--namespace", "/feeder_b"])
+    for proc in (proc_a, proc_b):
+        _, err = proc.communicate(timeout=150)
+        assert proc.returncode == 0, err[-3000:]
+    check_static_bag(cfg, bag_a, "distributed", "/feeder_a")
+    check_static_bag(cfg, bag_b, "centralized", "/feeder_b")
+    topics_a = set(read_bag(bag_a))
+    assert all(t.startswith("/feeder_a/") for t in topics_a), topics_a
+    # the clocks are separate: feeder A's bag holds exactly its own 1 + 117 + 1 clock ticks
+    assert len(read_bag(bag_a)["/feeder_a/clock"]) == run_static(cfg, "distributed").iterations + 2
+
+
+def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(cfg):
+    """Live graph: bess_ctrl_9's subscriptions; a bad bess_node fails configure; deactivate holds a safe setpoint."""
+    import rclpy
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    from std_msgs.msg import Float64MultiArray
+
+    from bess_dist_ctrl.bringup import node_command
+    from bess_dist_ctrl.zones import build_zone_models
+    from bess_msgs_py import topics
+    from grid_sim_node.feeder import Feeder
+
+    env = ros_env()
+    good = subprocess.Popen(node_command("bess_dist_ctrl", "bess_ctrl_9", "", {"bess_node": 9}, "controller.yaml"),
+                            env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    bad = subprocess.Popen(node_command("bess_dist_ctrl", "bess_ctrl_bad", "", {"bess_node": 99}, "controller.yaml"),
+                           env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    old = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
+    os.environ.update({k: env[k] for k in old})
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("probe", context=context)
+    held: list[Setpoint] = []
+    node.create_subscription(Float64MultiArray, topics.setpoint(9), lambda m: held.append(Setpoint.from_msg(m, "t")),
+                             topics.ROUND_QOS)
+
+    def call(name: str, transition: int) -> bool:
+        client = node.create_client(ChangeState, f"/{name}/change_state")
+        assert client.wait_for_service(timeout_sec=30), f"{name} never offered change_state"
+        fut = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
+        end = time.monotonic() + 30
+        while not fut.done() and time.monotonic() < end:
+            _spin(node, context)
+        return fut.result().success
+
+    try:
+        assert call("bess_ctrl_9", Transition.TRANSITION_CONFIGURE)
+        assert not call("bess_ctrl_bad", Transition.TRANSITION_CONFIGURE)
+        model = build_zone_models(cfg, Feeder(cfg.buses))[cfg.bess.nodes.index(9)]
+        expected = {"/" + topics.zone_measurement(9)} | {"/" + topics.multipliers(cfg.bess.nodes[z])
+                                                         for z in model.neighbour_zones}
+        infrastructure = {"/clock", "/parameter_events"}
+        end = time.monotonic() + 20
+        subs: set[str] = set()
+        while time.monotonic() < end:
+            subs = {n for n, _ in node.get_subscriber_names_and_types_by_node("bess_ctrl_9", "/")}
+            if expected <= subs:
+                break
+            _spin(node, context)
+        assert subs - infrastructure == expected
+        assert call("bess_ctrl_9", Transition.TRANSITION_ACTIVATE)
+        assert call("bess_ctrl_9", Transition.TRANSITION_DEACTIVATE)
+        end = time.monotonic() + 10
+        while not held and time.monotonic() < end:
+            _spin(node, context)
+        assert held and held[-1].iteration == 0 and held[-1].p_setpoint_pu == 0.0 and held[-1].q_setpoint_pu == 0.0
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        for proc in (good, bad):
+            proc.send_signal(2)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    assert "bess_node" in bad.stderr.read()
+
+
+def _spin(node, context) -> None:
+    from rclpy.executors import SingleThreadedExecutor
+
+    ex = SingleThreadedExecutor(context=context)
+    ex.add_node(node)
+    ex.spin_once(timeout_sec=0.05)
+    ex.remove_node(node)
+
+
+def test_bringup_rejects_existing_bag(tmp_path):
+    bag = tmp_path / "exists"
+    bag.mkdir()
+    proc = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.bringup", "--mode", "none", "--case", "static",
+                           "--bag", str(bag)], env=ros_env(), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "exists" in proc.stderr
