@@ -1,0 +1,76 @@
+"""Benchmark of the ROS 2 system as real processes (localhost, its own ROS_DOMAIN_ID).
+
+Prints: static distributed end-to-end time after start-up, the 24-hour distributed run time, the
+mean wall time of one dual-ascent iteration over DDS (plant -> 7 controllers -> multipliers ->
+setpoints -> plant) minus the in-process time of the same iteration (the DDS round-trip
+overhead), and the 24-hour equivalence with ``runs.run_day`` (max |setpoint difference|).
+
+    PYTHONPATH=. .venv/bin/python bench/bench_ros.py [--periods 1440] [--out bags/bench]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+from ros_helpers import read_bag, ros_env, run_bringup
+
+from bess_dist_ctrl.runs import run_day, run_static
+from bess_msgs_py.messages import PeriodSummary
+from grid_sim_node.config import load_system
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--periods", type=int, default=1440, help="periods of the day case (1440 = 24 h)")
+    ap.add_argument("--out", default="", help="keep the bags here (default: a temporary directory)")
+    args = ap.parse_args()
+    cfg = load_system()
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_ros_"))
+    out.mkdir(parents=True, exist_ok=True)
+    env = ros_env()
+
+    static = run_bringup(out / "static_distributed", "distributed", env=env, timeout_s=300)
+    t0 = time.perf_counter()
+    ref_static = run_static(cfg, "distributed", record=False)
+    in_process_s = time.perf_counter() - t0
+    per_iter_ros_ms = 1e3 * static["run_s"] / static["iterations_total"]
+    per_iter_local_ms = 1e3 * in_process_s / ref_static.iterations
+
+    day = run_bringup(out / "day_distributed", "distributed", case="day", env=env,
+                      extra=["--periods", str(args.periods)], timeout_s=7200)
+    ref_day = run_day(cfg, "distributed", periods=args.periods)
+    msgs = read_bag(out / "day_distributed")
+    summaries = sorted((PeriodSummary.from_msg(m, "bag") for m in msgs["/grid/period_summary"]),
+                       key=lambda s: s.period)
+    p = np.array([s.p_applied_pu for s in summaries])
+    q = np.array([s.q_applied_pu for s in summaries])
+    its = np.array([s.iterations for s in summaries])
+    result = {
+        "static_end_to_end_s": static["run_s"], "static_startup_s": static["startup_s"],
+        "static_iterations": static["iterations_total"],
+        "day_periods": day["periods"], "day_distributed_s": day["run_s"], "day_iterations": day["iterations_total"],
+        "day_in_process_s": round(ref_day.seconds, 3),
+        "iteration_ros_ms": round(per_iter_ros_ms, 3), "iteration_in_process_ms": round(per_iter_local_ms, 3),
+        "dds_round_trip_ms": round(per_iter_ros_ms - per_iter_local_ms, 3),
+        "day_max_abs_p_diff_pu": float(np.max(np.abs(p - ref_day.p_pu))),
+        "day_max_abs_q_diff_pu": float(np.max(np.abs(q - ref_day.q_pu))),
+        "day_iterations_equal": bool(np.array_equal(its, ref_day.iterations)),
+    }
+    print(json.dumps(result))
+    if not args.out:
+        shutil.rmtree(out)
+    ok = result["day_max_abs_p_diff_pu"] < 1e-9 and result["day_max_abs_q_diff_pu"] < 1e-9
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
