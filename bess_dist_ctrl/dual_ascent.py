@@ -67,31 +67,56 @@ class ZonePeriodData:
     period_h: float
 
 
-@dataclass
-class Multipliers:
-    """Multipliers of one zone; index ``i`` is the zone's ``i``-th node."""
+class _Block:
+    """Descriptor: block ``index`` (one value per zone node) of a :class:`Multipliers` buffer."""
 
-    theta_upper: np.ndarray
-    theta_lower: np.ndarray
-    nu_upper: np.ndarray  # free (equality) at nodes without BESS
-    nu_lower: np.ndarray  # used only at the BESS node
-    rho_upper: np.ndarray  # free at nodes without BESS
-    rho_lower: np.ndarray
-    kappa_upper: float = 0.0
-    kappa_lower: float = 0.0
+    def __init__(self, index: int) -> None:
+        self.index = index
+
+    def __get__(self, obj: Multipliers | None, owner: type) -> np.ndarray:
+        return obj.data[self.index * obj.nz:(self.index + 1) * obj.nz]  # a view
+
+    def __set__(self, obj: Multipliers, value: np.ndarray) -> None:
+        obj.data[self.index * obj.nz:(self.index + 1) * obj.nz] = value
+
+
+class _Scalar:
+    """Descriptor: one of the two scalars after the six blocks."""
+
+    def __init__(self, offset: int) -> None:
+        self.offset = offset
+
+    def __get__(self, obj: Multipliers | None, owner: type) -> float:
+        return float(obj.data[6 * obj.nz + self.offset])
+
+    def __set__(self, obj: Multipliers, value: float) -> None:
+        obj.data[6 * obj.nz + self.offset] = value
+
+
+class Multipliers:
+    """Multipliers of one zone in one flat buffer; entry ``i`` of each block is the zone's ``i``-th node."""
+
+    theta_upper = _Block(0)  # voltage upper bound
+    theta_lower = _Block(1)  # voltage lower bound
+    nu_upper = _Block(2)  # P upper bound; the free equality multiplier at nodes without BESS
+    nu_lower = _Block(3)  # P lower bound (BESS node only)
+    rho_upper = _Block(4)  # Q upper bound; free at nodes without BESS
+    rho_lower = _Block(5)  # Q lower bound (BESS node only)
+    kappa_upper = _Scalar(0)  # energy upper bound
+    kappa_lower = _Scalar(1)  # energy lower bound
+
+    __slots__ = ("data", "nz")
+
+    def __init__(self, data: np.ndarray, nz: int) -> None:
+        self.data = data
+        self.nz = nz
 
     @classmethod
     def zeros(cls, nz: int) -> Multipliers:
-        return cls(*(np.zeros(nz) for _ in range(6)))
+        return cls(np.zeros(6 * nz + 2), nz)
 
     def stacked(self) -> np.ndarray:
-        return np.r_[self.theta_upper, self.theta_lower, self.nu_upper, self.nu_lower,
-                     self.rho_upper, self.rho_lower, self.kappa_upper, self.kappa_lower]
-
-    @classmethod
-    def from_stacked(cls, v: np.ndarray, nz: int) -> Multipliers:
-        parts = [v[i * nz:(i + 1) * nz].copy() for i in range(6)]
-        return cls(*parts, float(v[6 * nz]), float(v[6 * nz + 1]))
+        return self.data.copy()
 
 
 @dataclass(frozen=True)
@@ -124,6 +149,8 @@ class ZoneAgent:
         self._is_bess = np.zeros(nz, dtype=bool)
         self._is_bess[self.model.bess_local] = True
         self._free = ~self._is_bess
+        self._free_index = np.flatnonzero(self._free)
+        self._packet_columns: dict[tuple[tuple[int, tuple[int, ...]], int], int] = {}
         self._lower_bound = np.zeros(6 * nz + 2)
         self._lower_bound[2 * nz:3 * nz][self._free] = -np.inf
         self._lower_bound[4 * nz:5 * nz][self._free] = -np.inf
@@ -136,6 +163,19 @@ class ZoneAgent:
         self._y_prev = self.y.stacked()
         self._v_prev = None
         self._build_steps(data)
+        nz = len(self.model.nodes)
+        self._c = 1.0 + data.k_weight * data.period_h**2
+        # constant part of the minimiser's numerator: p_base + K dT e (e only at the BESS node)
+        self._p_const = data.p_base.astype(float, copy=True)
+        self._p_const[self.model.bess_local] += data.k_weight * data.period_h * (data.energy_ref_puh - data.energy_puh)
+        lower, upper = power_bounds(data.p_max, data.energy_puh, data.energy_min_puh, data.energy_max_puh,
+                                    data.period_h)
+        self._p_bounds = (float(lower), float(upper))
+        self._p_hi = np.where(self._is_bess, data.p_max, 0.0)
+        self._q_hi = np.where(self._is_bess, data.q_max, 0.0)
+        self._grad = np.zeros(6 * nz + 2)
+        self._stack_nu = np.zeros(nz + len(self.model.remote_nodes))
+        self._stack_rho = np.zeros(nz + len(self.model.remote_nodes))
 
     def reset(self) -> None:
         """Cold start: all multipliers to zero."""
@@ -161,7 +201,7 @@ class ZoneAgent:
         rho = s / np.diag(own_x)
         kappa = s * c / (data.period_h**2 * own_r[self.model.bess_local, self.model.bess_local])
         self._diag_steps = np.r_[theta, theta, nu, nu, rho, rho, kappa, kappa]
-        free = np.flatnonzero(self._free)
+        free = self._free_index
         if len(free):
             self._block_nu = s * c * np.linalg.inv(own_r[np.ix_(free, free)])
             self._block_rho = s * np.linalg.inv(own_x[np.ix_(free, free)])
@@ -190,15 +230,15 @@ class ZoneAgent:
         """
         data = self.period
         assert data is not None, "begin_period() first"
+        nz = len(self.model.nodes)
         nu_eff, rho = self._effective()
         theta = self.y.theta_upper - self.y.theta_lower
-        c = 1.0 + data.k_weight * data.period_h**2
-        gap = np.zeros(len(self.model.nodes))
-        gap[self.model.bess_local] = data.energy_ref_puh - data.energy_puh
-        lap_nu = self.model.lap_r @ np.r_[nu_eff, remote[0]]
-        lap_rho = self.model.lap_x @ np.r_[rho, remote[1]]
-        p = -(data.p_base + data.k_weight * data.period_h * gap + theta + lap_nu) / c
-        q = -data.q_base - theta - lap_rho
+        self._stack_nu[:nz] = nu_eff
+        self._stack_nu[nz:] = remote[0]
+        self._stack_rho[:nz] = rho
+        self._stack_rho[nz:] = remote[1]
+        p = -(self._p_const + theta + self.model.lap_r @ self._stack_nu) / self._c
+        q = -data.q_base - theta - self.model.lap_x @ self._stack_rho
         p_sp, q_sp = self.limit(p[self.model.bess_local], q[self.model.bess_local])
         self._iterate = ZoneIterate(p, q, p_sp, q_sp)
         return self._iterate
@@ -206,10 +246,10 @@ class ZoneAgent:
     def limit(self, p_cmd: float, q_cmd: float) -> tuple[float, float]:
         """Clip a command into the BESS box: P range and SoC headroom, ``|Q| <= Q_max`` (linearised)."""
         d = self.period
-        assert d is not None
-        lower, upper = power_bounds(d.p_max, d.energy_puh, d.energy_min_puh, d.energy_max_puh, d.period_h)
-        p = float(np.clip(p_cmd, lower, upper)) if np.isfinite(p_cmd) else float(np.clip(0.0, lower, upper))
-        q = float(np.clip(q_cmd, -d.q_max, d.q_max)) if np.isfinite(q_cmd) else 0.0
+        assert d is not None, "begin_period() first"
+        lower, upper = self._p_bounds
+        p = min(max(float(p_cmd), lower), upper) if np.isfinite(p_cmd) else min(max(0.0, lower), upper)
+        q = min(max(float(q_cmd), -d.q_max), d.q_max) if np.isfinite(q_cmd) else 0.0
         return p, q
 
     # --- STEP 1 of the paper: the multiplier update -----------------------------------------
@@ -220,19 +260,24 @@ class ZoneAgent:
         nz = len(self.model.nodes)
         b = self.model.bess_local
         v = np.asarray(v_measured_pu, dtype=float)
-        p_hi = np.where(self._is_bess, data.p_max, 0.0)
-        q_hi = np.where(self._is_bess, data.q_max, 0.0)
         energy_next = data.energy_puh - data.period_h * it.p_pu[b]
-        grad = np.r_[v - data.v_upper, data.v_lower - v,
-                     it.p_pu - p_hi, np.where(self._is_bess, -p_hi - it.p_pu, 0.0),
-                     it.q_pu - q_hi, np.where(self._is_bess, -q_hi - it.q_pu, 0.0),
-                     energy_next - data.energy_max_puh, data.energy_min_puh - energy_next]
+        grad = self._grad
+        grad[:nz] = v - data.v_upper
+        grad[nz:2 * nz] = data.v_lower - v
+        grad[2 * nz:3 * nz] = it.p_pu - self._p_hi
+        grad[3 * nz:4 * nz] = 0.0
+        grad[3 * nz + b] = -data.p_max - it.p_pu[b]
+        grad[4 * nz:5 * nz] = it.q_pu - self._q_hi
+        grad[5 * nz:6 * nz] = 0.0
+        grad[5 * nz + b] = -data.q_max - it.q_pu[b]
+        grad[6 * nz] = energy_next - data.energy_max_puh
+        grad[6 * nz + 1] = data.energy_min_puh - energy_next
         step = self._diag_steps * grad
         if self._block_nu is not None:
-            free = np.flatnonzero(self._free)
+            free = self._free_index
             step[2 * nz + free] = self._block_nu @ grad[2 * nz + free]
             step[4 * nz + free] = self._block_rho @ grad[4 * nz + free]
-        y = self.y.stacked()
+        y = self.y.data
         y_new = np.maximum(y + step, self._lower_bound)
         if self.rule.mode == ACCELERATED:
             if (y_new - y) @ (y_new - self._y_prev) < 0.0:  # adaptive restart (O'Donoghue-Candes)
@@ -243,14 +288,21 @@ class ZoneAgent:
         else:
             y_next = y_new
         self._y_prev = y_new
-        self.y = Multipliers.from_stacked(y_next, nz)
+        self.y = Multipliers(y_next, nz)
         dv = np.inf if self._v_prev is None else float(np.max(np.abs(v - self._v_prev)))
         self._v_prev = v
-        residual = np.r_[np.abs(it.p_pu[self._free]), np.abs(it.q_pu[self._free]),
-                         np.maximum(grad[:2 * nz], 0.0),
-                         max(abs(it.p_pu[b]) - data.p_max, 0.0), max(abs(it.q_pu[b]) - data.q_max, 0.0),
-                         max(grad[-2], 0.0) / data.period_h, max(grad[-1], 0.0) / data.period_h]
-        return dv, float(residual.max())
+        free = self._free
+        residual = max(
+            float(np.max(np.abs(it.p_pu[free]), initial=0.0)),
+            float(np.max(np.abs(it.q_pu[free]), initial=0.0)),
+            float(np.max(grad[:2 * nz])),
+            abs(it.p_pu[b]) - data.p_max,
+            abs(it.q_pu[b]) - data.q_max,
+            grad[6 * nz] / data.period_h,
+            grad[6 * nz + 1] / data.period_h,
+            0.0,
+        )
+        return dv, residual
 
     # --- neighbour packets ------------------------------------------------------------------
     def remote_from_packets(self, packets: dict[int, tuple[list[int], np.ndarray]]) -> np.ndarray:
@@ -261,9 +313,13 @@ class ZoneAgent:
         remote = np.empty((2, len(self.model.remote_nodes)))
         for i, (node, zone) in enumerate(zip(self.model.remote_nodes, self.model.remote_zone, strict=True)):
             numbers, values = packets[int(zone)]
-            try:
-                col = list(numbers).index(int(node) + 2)
-            except ValueError:
-                raise KeyError(f"packet of zone {int(zone)} lacks node {int(node) + 2}") from None
+            key = (int(zone), tuple(numbers))
+            col = self._packet_columns.get((key, i))
+            if col is None:
+                try:
+                    col = list(numbers).index(int(node) + 2)
+                except ValueError:
+                    raise KeyError(f"packet of zone {int(zone)} lacks node {int(node) + 2}") from None
+                self._packet_columns[(key, i)] = col
             remote[:, i] = values[:, col]
         return remote
