@@ -231,7 +231,14 @@ def _soc_figure(runs: Sequence[RunData], cfg: SystemConfig, out: Path, which: st
                "distributed": ("fig11_soc_distributed", "Fig. 11: BESS SoC, distributed control"),
                "difference": ("fig12_soc_difference", "Fig. 12: SoC difference, distributed - centralised")}
     key, title = numbers[which]
-    central, dist = _central_and_distributed(runs, title.split(":")[0])
+    what = title.split(":")[0]
+    if which == "difference":
+        central, dist = _central_and_distributed(runs, what)
+    else:
+        found = [r for r in _day_runs(runs, what) if r.mode == which]
+        if not found:
+            raise SkippedFigureError(f"{what}: needs a {which} 24-hour run with topic {SUMMARY}")
+        central = dist = found[0]
     assert central.summary is not None and dist.summary is not None
     n = min(central.summary.n_periods, dist.summary.n_periods)
     fig, ax = plt.subplots(figsize=(9, 4))

@@ -132,7 +132,7 @@ def play(recording: Recording, rate: float = 1.0, loop: bool = False, delay_s: f
     pubs = {topic: node.create_publisher(classes[topic], topic, to_rclpy_qos(recording.qos[topic]))
             for topic in recording.types}
     clock_cls = message_class(CLOCK_TYPE)
-    synth_clock = CLOCK_TOPIC not in pubs
+    synth_clock = CLOCK_TYPE not in recording.types.values()  # a (remapped) clock is replayed as recorded
     clock_pub = node.create_publisher(clock_cls, CLOCK_TOPIC, to_rclpy_qos(None)) if synth_clock else None
     count = 0
     try:

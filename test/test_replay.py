@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -103,3 +104,27 @@ def test_corrupt_bag_is_a_one_line_error(tmp_path):
     _, err = proc.communicate(timeout=30)
     assert proc.returncode != 0
     assert "Traceback" not in err and err.strip().startswith("error:") and len(err.strip().splitlines()) == 1
+
+
+def test_loop_repeats_until_interrupted(bag):
+    recording = load_recording(bag, ("grid/period_summary", "grid/state"))  # 0.24 s apart in the bag
+    (summary,) = [m.raw for m in recording.messages if m.topic == "/grid/period_summary"]
+    rclpy.init()
+    node = rclpy.create_node("replay_loop_listener")
+    received: list[bytes] = []
+    try:
+        for topic, keep in (("/grid/period_summary", received.append), ("/grid/state", lambda raw: None)):
+            node.create_subscription(message_class(recording.types[topic]), topic, keep,
+                                     to_rclpy_qos(recording.qos[topic]), raw=True)
+        proc = start_replay(str(bag), "--loop", "--rate", "4", "--wait-for-subscribers", "15",
+                            "--topics", "grid/period_summary", "grid/state")
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and len(received) < 3:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()
+    assert len(received) >= 3 and all(raw == summary for raw in received)
+    assert proc.returncode == 0 and "Traceback" not in err
