@@ -75,7 +75,8 @@ def missing_messages(run: RunData) -> list[str]:
         if topic == BUS_VOLTAGE and run.summary is not None and not run.is_static:
             continue  # day runs do not need per-iteration voltages
         if topic in SKIPPED_BY_TOPIC:
-            messages.append(f"run {run.name}: topic {topic} not in bag {run.path}; skipped {SKIPPED_BY_TOPIC[topic]}")
+            messages.append(f"run {run.name}: no messages on topic {topic} in bag {run.path}; "
+                            f"skipped {SKIPPED_BY_TOPIC[topic]}")
     return messages
 
 

@@ -162,3 +162,12 @@ def test_corrupt_bag_gives_one_line_error(tmp_path, bags, damage):
     assert len(lines) == 1 and lines[0].startswith("error:") and str(bag) in lines[0]
     with pytest.raises(BagError):
         read_run(bag)
+
+
+def test_static_run_without_bus_voltage_skips_figs_3_to_5(tmp_path, cfg):
+    bag = tmp_path / "static_distributed"
+    write_static_bag(bag, cfg, "distributed", FixtureOptions(drop_topics=("grid/bus_voltage",)))
+    messages = compare([bag], tmp_path / "out")
+    assert any("static_distributed" in m and "grid/bus_voltage" in m and "Figs 3-5" in m for m in messages)
+    assert not list((tmp_path / "out").glob("fig0[345]_*.png"))
+    assert "static_distributed" in read_table(tmp_path / "out")  # the table row needs only the summary
