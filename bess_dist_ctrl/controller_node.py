@@ -13,7 +13,8 @@ and simply not applied (``compute_setpoint`` only caches the iterate, so the age
 identical to the in-process loop).
 
 If a neighbour stays silent for ``neighbour_timeout_s`` (steady clock) its last packet (or zeros) is
-used and the controller reports "missing neighbour" in diagnostics. Deactivating publishes a hold
+used, it is not waited for again until it speaks, and the controller reports "missing neighbour"
+in diagnostics. Deactivating publishes a hold
 setpoint (iteration 0) at ``limit(0, 0)`` and stops answering.
 """
 
@@ -90,6 +91,7 @@ class ZoneControllerNode(LifecycleNode):
         self.waiting = 0  # iteration whose setpoint is due (neighbour packets awaited)
         self.packets: dict[tuple[int, int], dict[int, Multipliers]] = {}
         self.last_packet: dict[int, Multipliers] = {}
+        self.silent: set[int] = set()  # neighbours that timed out: not waited for until they speak again
         self.report = (math.inf, math.inf)
         self.wait_since = 0.0
         self.stats = {"clipped": 0, "voltage_violations": 0, "missing_neighbour_events": 0, "iterations": 0}
@@ -188,6 +190,7 @@ class ZoneControllerNode(LifecycleNode):
         except MessageRejected as err:
             self._reject(err)
             return
+        self.silent.discard(nb)
         self.packets.setdefault((mm.period, mm.iteration), {})[nb] = mm
         self.last_packet[nb] = mm
         if self.active:
@@ -198,7 +201,7 @@ class ZoneControllerNode(LifecycleNode):
         if self.period < 0 or self.waiting == 0 or getattr(self, "_computed", None) == key:
             return
         got = self.packets.get(key, {})
-        missing = [nb for nb in self.neighbours if nb not in got]
+        missing = [nb for nb in self.neighbours if nb not in got and nb not in self.silent]
         if missing and not force:
             return
         packets = {}
@@ -225,6 +228,7 @@ class ZoneControllerNode(LifecycleNode):
         if time.monotonic() - self.wait_since > self.timeout_s:
             got = self.packets.get((self.period, self.waiting), {})
             missing = [nb for nb in self.neighbours if nb not in got]
+            self.silent.update(missing)
             self.stats["missing_neighbour_events"] += 1
             self.diag_pub.publish(diagnostic(self, WARN, "missing neighbour multipliers; using last known",
                                              {"period": self.period, "iteration": self.waiting, "missing": missing}))
