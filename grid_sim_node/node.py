@@ -95,6 +95,7 @@ class GridSimNode(LifecycleNode):
         self.r_bb = CentralizedSolver(feeder, np.asarray(cfg.bess.nodes) - 2, cfg.soc_weight_k,
                                       cfg.control.period_h).r_bb
         self.bess_nodes = list(cfg.bess.nodes)
+        self.held: dict[int, tuple[float, float]] = {}  # BESS node -> (P, Q) held for a deactivated controller
         self.zone_nodes = {b: [v for v in cfg.zones[b] if v > 1] for b in self.bess_nodes}
         self.clock_pub = self.create_publisher(ClockMsg, topics.CLOCK, topics.CLOCK_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
@@ -135,7 +136,6 @@ class GridSimNode(LifecycleNode):
             return
         self._start_timer.cancel()
         self.destroy_timer(self._start_timer)
-        self.held: dict[int, tuple[float, float]] = {}
         self.wall_start = time.perf_counter()
         self.total_iterations = 0
         self._begin_period(0)
@@ -186,13 +186,13 @@ class GridSimNode(LifecycleNode):
         topic = topics.setpoint(bess_node)
         try:
             sp = Setpoint.from_msg(msg, topic)
-            if not self.active or self.done or not hasattr(self, "t"):
-                raise MessageRejected(topic, "plant is not running a period")
-            if sp.iteration == 0:  # hold from a deactivated controller
+            if sp.iteration == 0:  # hold from a deactivated controller: valid at any time after configure
                 self.held[bess_node] = (sp.p_setpoint_pu, sp.q_setpoint_pu)
                 self.get_logger().warn(f"BESS {bess_node} held at P={sp.p_setpoint_pu} Q={sp.q_setpoint_pu}")
                 self._try_round()
                 return
+            if not self.active or self.done or not hasattr(self, "t"):
+                raise MessageRejected(topic, "plant is not running a period")
             check_fresh(topic, (sp.period, sp.iteration), (self.t, self.k))
             if sp.period != self.t:
                 raise MessageRejected(topic, f"setpoint for future period {sp.period}")

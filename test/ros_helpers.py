@@ -52,3 +52,73 @@ def read_bag(bag: Path) -> dict[str, list]:
         for conn, _, raw in reader.messages():
             out[conn.topic].append(reader.deserialize(raw, conn.msgtype))
     return dict(out)
+
+
+class Probe:
+    """A test-side rclpy node in its own context on the domain of ``env`` (restores os.environ on close)."""
+
+    def __init__(self, env: dict[str, str], name: str = "probe") -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        keys = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")
+        self._old = {k: os.environ.get(k) for k in keys}
+        os.environ.update({k: env[k] for k in keys})
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def spin(self, seconds: float = 0.05) -> None:
+        self.executor.spin_once(timeout_sec=seconds)
+
+    def change_state(self, name: str, transition: int, timeout_s: float = 30.0) -> bool:
+        """Call ``<name>/change_state``; return the service's success flag."""
+        import time
+
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+
+        client = self.node.create_client(ChangeState, f"{name}/change_state")
+        assert client.wait_for_service(timeout_sec=timeout_s), f"{name} never offered change_state"
+        fut = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
+        end = time.monotonic() + timeout_s
+        while not fut.done() and time.monotonic() < end:
+            self.spin()
+        assert fut.done(), f"{name}: no answer to transition {transition}"
+        self.node.destroy_client(client)
+        return bool(fut.result().success)
+
+    def close(self) -> None:
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+        for k, v in self._old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def wait_active(probe: Probe, name: str, timeout_s: float = 60.0) -> bool:
+    """Poll ``<name>/get_state`` until the managed node is active."""
+    import time
+
+    from lifecycle_msgs.msg import State
+    from lifecycle_msgs.srv import GetState
+
+    client = probe.node.create_client(GetState, f"{name}/get_state")
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if client.service_is_ready():
+            fut = client.call_async(GetState.Request())
+            while not fut.done() and time.monotonic() < end:
+                probe.spin()
+            if fut.done() and fut.result().current_state.id == State.PRIMARY_STATE_ACTIVE:
+                probe.node.destroy_client(client)
+                return True
+        probe.spin(0.02)
+    return False

@@ -5,14 +5,13 @@ Every test uses its own ROS_DOMAIN_ID and localhost-only discovery; bags go to t
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
-from ros_helpers import ROOT, read_bag, ros_env, run_bringup, start_bringup
+from ros_helpers import ROOT, Probe, read_bag, ros_env, run_bringup, start_bringup, wait_active
 
 from bess_dist_ctrl.runs import run_static
 from bess_msgs_py.messages import PeriodSummary, Setpoint
@@ -108,9 +107,7 @@ def test_two_feeders_in_one_graph_do_not_cross_talk(cfg, tmp_path):
 
 def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(cfg):
     """Live graph: bess_ctrl_9's subscriptions; a bad bess_node fails configure; deactivate holds a safe setpoint."""
-    import rclpy
     from lifecycle_msgs.msg import Transition
-    from lifecycle_msgs.srv import ChangeState
     from std_msgs.msg import Float64MultiArray
 
     from bess_dist_ctrl.bringup import node_command
@@ -123,27 +120,13 @@ def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(
                             env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     bad = subprocess.Popen(node_command("bess_dist_ctrl", "bess_ctrl_bad", "", {"bess_node": 99}, "controller.yaml"),
                            env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    old = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
-    os.environ.update({k: env[k] for k in old})
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("probe", context=context)
+    probe = Probe(env)
     held: list[Setpoint] = []
-    node.create_subscription(Float64MultiArray, topics.setpoint(9), lambda m: held.append(Setpoint.from_msg(m, "t")),
-                             topics.ROUND_QOS)
-
-    def call(name: str, transition: int) -> bool:
-        client = node.create_client(ChangeState, f"/{name}/change_state")
-        assert client.wait_for_service(timeout_sec=30), f"{name} never offered change_state"
-        fut = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
-        end = time.monotonic() + 30
-        while not fut.done() and time.monotonic() < end:
-            _spin(node, context)
-        return fut.result().success
-
+    probe.node.create_subscription(Float64MultiArray, "/" + topics.setpoint(9),
+                                   lambda m: held.append(Setpoint.from_msg(m, "t")), topics.ROUND_QOS)
     try:
-        assert call("bess_ctrl_9", Transition.TRANSITION_CONFIGURE)
-        assert not call("bess_ctrl_bad", Transition.TRANSITION_CONFIGURE)
+        assert probe.change_state("/bess_ctrl_9", Transition.TRANSITION_CONFIGURE)
+        assert not probe.change_state("/bess_ctrl_bad", Transition.TRANSITION_CONFIGURE)
         model = build_zone_models(cfg, Feeder(cfg.buses))[cfg.bess.nodes.index(9)]
         expected = {"/" + topics.zone_measurement(9)} | {"/" + topics.multipliers(cfg.bess.nodes[z])
                                                          for z in model.neighbour_zones}
@@ -151,25 +134,19 @@ def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(
         end = time.monotonic() + 20
         subs: set[str] = set()
         while time.monotonic() < end:
-            subs = {n for n, _ in node.get_subscriber_names_and_types_by_node("bess_ctrl_9", "/")}
+            subs = {n for n, _ in probe.node.get_subscriber_names_and_types_by_node("bess_ctrl_9", "/")}
             if expected <= subs:
                 break
-            _spin(node, context)
+            probe.spin()
         assert subs - infrastructure == expected
-        assert call("bess_ctrl_9", Transition.TRANSITION_ACTIVATE)
-        assert call("bess_ctrl_9", Transition.TRANSITION_DEACTIVATE)
+        assert probe.change_state("/bess_ctrl_9", Transition.TRANSITION_ACTIVATE)
+        assert probe.change_state("/bess_ctrl_9", Transition.TRANSITION_DEACTIVATE)
         end = time.monotonic() + 10
         while not held and time.monotonic() < end:
-            _spin(node, context)
+            probe.spin()
         assert held and held[-1].iteration == 0 and held[-1].p_setpoint_pu == 0.0 and held[-1].q_setpoint_pu == 0.0
     finally:
-        node.destroy_node()
-        rclpy.shutdown(context=context)
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        probe.close()
         for proc in (good, bad):
             proc.send_signal(2)
             try:
@@ -179,13 +156,42 @@ def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(
     assert "bess_node" in bad.stderr.read()
 
 
-def _spin(node, context) -> None:
-    from rclpy.executors import SingleThreadedExecutor
+def test_deactivated_controller_holds_its_bess_while_the_rest_carries_on(cfg, tmp_path):
+    import shutil
 
-    ex = SingleThreadedExecutor(context=context)
-    ex.add_node(node)
-    ex.spin_once(timeout_sec=0.05)
-    ex.remove_node(node)
+    from lifecycle_msgs.msg import Transition
+
+    from grid_sim_node.config import CONFIG_DIR
+
+    # without BESS 27 the other zones cannot meet the stop rule: cap the iterations so the run stays short
+    cfg_dir = tmp_path / "config"
+    shutil.copytree(CONFIG_DIR, cfg_dir, ignore=shutil.ignore_patterns("ros", "tools"))
+    system = cfg_dir / "system.yaml"
+    system.write_text(system.read_text().replace("max_iterations: 300", "max_iterations: 20"))
+    assert "max_iterations: 20" in system.read_text()
+    env = ros_env()
+    bag = tmp_path / "deactivate"
+    periods = 40
+    proc = start_bringup(bag, "distributed", case="day", env=env,
+                         extra=["--periods", str(periods), "--config", str(system)])
+    probe = Probe(env)
+    try:
+        assert wait_active(probe, "/bess_ctrl_27"), "bess_ctrl_27 never became active"
+        time.sleep(1.0)  # let the case get under way
+        ok = probe.change_state("/bess_ctrl_27", Transition.TRANSITION_DEACTIVATE)
+        assert ok, "could not deactivate bess_ctrl_27"
+    finally:
+        probe.close()
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-3000:]
+    msgs = read_bag(bag)
+    summaries = sorted((PeriodSummary.from_msg(m, "bag") for m in msgs["/grid/period_summary"]),
+                       key=lambda s: s.period)
+    assert [s.period for s in summaries] == list(range(periods))
+    z = cfg.bess.nodes.index(27)
+    assert summaries[-1].p_applied_pu[z] == 0.0 and summaries[-1].q_applied_pu[z] == 0.0
+    diag_text = " ".join(st.message for m in msgs["/diagnostics"] for st in m.status)
+    assert "missing neighbour" in diag_text and "deactivated" in diag_text
 
 
 def test_bringup_rejects_existing_bag(tmp_path):
@@ -194,3 +200,31 @@ def test_bringup_rejects_existing_bag(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.bringup", "--mode", "none", "--case", "static",
                            "--bag", str(bag)], env=ros_env(), cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "exists" in proc.stderr
+
+
+def test_ctrl_c_stops_every_process_and_leaves_a_readable_bag(cfg, tmp_path):
+    bag = tmp_path / "interrupted"
+    proc = start_bringup(bag, "distributed", case="day")
+    end = time.monotonic() + 60
+    while not (bag / "metadata.yaml").exists() and not list(bag.glob("*.mcap")) and time.monotonic() < end:
+        time.sleep(0.2)
+    time.sleep(10.0)  # well into the day case
+    proc.send_signal(2)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-3000:]
+    assert (bag / "metadata.yaml").is_file()
+    msgs = read_bag(bag)
+    summaries = [PeriodSummary.from_msg(m, "bag") for m in msgs["/grid/period_summary"]]
+    assert msgs["/clock"] and summaries, "the interrupted run recorded nothing"
+    assert len(summaries) < 1440
+
+
+def test_none_mode_runs_without_controllers(cfg, tmp_path):
+    bag = tmp_path / "none"
+    summary = run_bringup(bag, "none", extra=["--plant", "distflow"])
+    assert set(summary["exit_codes"]) == {"grid_sim", "recorder"}
+    (msg,) = read_bag(bag)["/grid/period_summary"]
+    s = PeriodSummary.from_msg(msg, "bag")
+    ref = run_static(cfg, "none", plant_model="distflow")
+    assert s.iterations == 0 and not s.p_applied_pu.any()
+    assert s.v_max_pu == pytest.approx(float(ref.measurement.voltage_pu.max()), abs=1e-12)
