@@ -134,7 +134,7 @@ class Bringup:
             self._spin_until(node, lambda: len(self.summaries) >= self.n_periods, self.args.timeout,
                              "the last period summary")
             t_done = time.monotonic()
-            end = time.monotonic() + 0.5  # let the recorder drain the final messages
+            end = time.monotonic() + 2.0  # let the recorder match late publishers and drain the final messages
             while time.monotonic() < end:
                 rclpy.spin_once(node, timeout_sec=0.05)
         finally:

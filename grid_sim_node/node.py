@@ -50,6 +50,7 @@ from grid_sim_node.scenario import minute_injections, static_injections
 
 MODES = ("none", "centralized", "distributed")
 ITERATION_STAMP_S = 1e-3
+START_SETTLE_S = 0.5
 
 
 class GridSimNode(LifecycleNode):
@@ -133,6 +134,12 @@ class GridSimNode(LifecycleNode):
             ok &= all(self.count_publishers(self.resolve_topic_name(topics.setpoint(b))) >= 1
                       for b in self.bess_nodes)
         if not ok:
+            self._ready_since = None
+            return
+        # graph-level presence is not yet a DDS match everywhere: let discovery settle for a moment
+        now = time.monotonic()
+        self._ready_since = getattr(self, "_ready_since", None) or now
+        if now - self._ready_since < START_SETTLE_S:
             return
         self._start_timer.cancel()
         self.destroy_timer(self._start_timer)

@@ -171,13 +171,13 @@ def test_deactivated_controller_holds_its_bess_while_the_rest_carries_on(cfg, tm
     assert "max_iterations: 20" in system.read_text()
     env = ros_env()
     bag = tmp_path / "deactivate"
-    periods = 40
+    periods = 200
     proc = start_bringup(bag, "distributed", case="day", env=env,
                          extra=["--periods", str(periods), "--config", str(system)])
     probe = Probe(env)
     try:
         assert wait_active(probe, "/bess_ctrl_27"), "bess_ctrl_27 never became active"
-        time.sleep(1.0)  # let the case get under way
+        time.sleep(0.5)  # let the case get under way (200 periods take well over 5 s)
         ok = probe.change_state("/bess_ctrl_27", Transition.TRANSITION_DEACTIVATE)
         assert ok, "could not deactivate bess_ctrl_27"
     finally:
