@@ -29,7 +29,12 @@ def run_bringup(bag: Path, mode: str, case: str = "static", env: dict[str, str] 
                 extra: list[str] | None = None, timeout_s: float = 120.0) -> dict:
     """Run bringup to completion; return its JSON summary (raise with its stderr on failure)."""
     proc = start_bringup(bag, mode, case, env, extra)
-    out, err = proc.communicate(timeout=timeout_s)
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(2)  # bringup stops its own children on SIGINT; never leave a run behind
+        proc.communicate(timeout=60)
+        raise
     if proc.returncode != 0:
         raise AssertionError(f"bringup exited {proc.returncode}:\n{err[-4000:]}")
     lines = [ln for ln in out.splitlines() if ln.strip()]

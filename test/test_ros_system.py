@@ -182,7 +182,12 @@ def test_deactivated_controller_holds_its_bess_while_the_rest_carries_on(cfg, tm
         assert ok, "could not deactivate bess_ctrl_27"
     finally:
         probe.close()
-    _, err = proc.communicate(timeout=120)
+    try:
+        _, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(2)
+        proc.communicate(timeout=60)
+        raise
     assert proc.returncode == 0, err[-3000:]
     msgs = read_bag(bag)
     summaries = sorted((PeriodSummary.from_msg(m, "bag") for m in msgs["/grid/period_summary"]),
