@@ -20,7 +20,7 @@ from bess_dist_ctrl import figures, report
 from bess_dist_ctrl.bag_reader import BUS_VOLTAGE, SUMMARY, BagError, RunData, read_run
 from grid_sim_node.config import DEFAULT_SYSTEM_FILE, ConfigError, SystemConfig, load_system
 
-COLUMNS = ("run", "case", "mode", "ploss_pu", "total_loss_pu", "ploss_over_total", "energy_lost_mwh",
+COLUMNS = ("run", "case", "mode", "ploss_pu", "total_loss_pu", "ratio_total_over_ploss", "energy_lost_mwh",
            "peak_loss_pu", "minutes_above_upper", "minutes_below_lower", "soc_min", "soc_max",
            "iterations_mean", "iterations_max")
 SKIPPED_BY_TOPIC = {SUMMARY: "its Table 2 row and Figs 7-13", BUS_VOLTAGE: "Figs 3-5"}
@@ -34,7 +34,8 @@ def table_row(run: RunData, cfg: SystemConfig) -> dict[str, float | int | str]:
     if run.is_static:
         loss = float(s.loss_eq13_pu[0])
         total = loss + float(s.regulation_cost_pu[0])
-        row.update(case="static", ploss_pu=loss, total_loss_pu=total, ploss_over_total=loss / total if total else "")
+        row.update(case="static", ploss_pu=loss, total_loss_pu=total,
+                   ratio_total_over_ploss=total / loss if loss else "")
     else:
         period_h = cfg.control.period_h
         row.update(case="day", energy_lost_mwh=float(np.sum(s.loss_eq13_pu)) * cfg.base_mva * period_h,

@@ -61,7 +61,7 @@ def test_static_table_matches_in_process_study(compared, cfg, mode):
     assert row["case"] == "static"
     assert float(row["ploss_pu"]) == pytest.approx(study.loss_eq13_pu, abs=1e-9)
     assert float(row["total_loss_pu"]) == pytest.approx(study.total_cost_pu, abs=1e-9)
-    assert float(row["ploss_over_total"]) == pytest.approx(study.loss_eq13_pu / study.total_cost_pu, abs=1e-9)
+    assert float(row["ratio_total_over_ploss"]) == pytest.approx(study.total_cost_pu / study.loss_eq13_pu, abs=1e-9)
     assert int(row["iterations_max"]) == study.iterations
 
 
