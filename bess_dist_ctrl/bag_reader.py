@@ -101,6 +101,7 @@ class IterationSeries:
     nodes: np.ndarray
     voltage_pu: np.ndarray  # (N, n)
     loss_eq13_pu: np.ndarray | None  # (N,) when the bag carries it per iteration
+    regulation_cost_pu: np.ndarray | None = None  # (N,) likewise
 
 
 @dataclass
@@ -148,11 +149,13 @@ def _summary(rows: list[Labelled]) -> PeriodSeries:
 def _iterations(rows: list[Labelled]) -> IterationSeries:
     first = min(r.period for r in rows)
     rows = sorted((r for r in rows if r.period == first), key=lambda r: r.iteration)
-    loss = (np.array([r.scalar("loss_eq13_pu") for r in rows])
-            if all("loss_eq13_pu" in r.blocks for r in rows) else None)
+    def optional(name: str) -> np.ndarray | None:
+        return np.array([r.scalar(name) for r in rows]) if all(name in r.blocks for r in rows) else None
+
     nodes = rows[0].blocks["bus_voltage_nodes"].astype(int)
     return IterationSeries(first, np.array([r.iteration for r in rows]), nodes,
-                           np.array([r.blocks["bus_voltage_pu"] for r in rows]), loss)
+                           np.array([r.blocks["bus_voltage_pu"] for r in rows]), optional("loss_eq13_pu"),
+                           optional("regulation_cost_pu"))
 
 
 def read_run(path: Path | str) -> RunData:

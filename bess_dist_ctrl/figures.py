@@ -159,9 +159,13 @@ def fig4_loss_convergence(runs: Sequence[RunData], cfg: SystemConfig, out: Path)
         raise SkippedFigureError(f"Fig 4: run {run.name}: topic {BUS_VOLTAGE} carries no per-iteration "
                                  "loss_eq13_pu block")
     fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(it.iteration, it.loss_eq13_pu * cfg.base_mva * 1000.0)
+    kw = cfg.base_mva * 1000.0
+    ax.plot(it.iteration, it.loss_eq13_pu * kw, label="Ploss, eq. (13)")
+    if it.regulation_cost_pu is not None:
+        ax.plot(it.iteration, (it.loss_eq13_pu + it.regulation_cost_pu) * kw, label="Total Loss (Ploss + EF)")
+    ax.legend()
     ax.set_xlabel("iteration (-)")
-    ax.set_ylabel("network loss, eq. (13) (kW)")
+    ax.set_ylabel("loss (kW)")
     ax.grid(alpha=0.3)
     return _save(fig, out, "fig04_loss_convergence", f"Fig. 4: loss convergence, static case ({run.name})")
 

@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 from collections.abc import Callable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+try:  # rclpy >= 7.1 (Jazzy) ships the events executor; it wakes per event instead of rebuilding a wait set
+    from rclpy.experimental import EventsExecutor as _FastExecutor
+except ImportError:  # pragma: no cover - older system rclpy
+    _FastExecutor = SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
@@ -44,17 +51,23 @@ ERROR = 2
 
 
 def run_node(factory: Callable[[], Node]) -> int:
-    """Spin a node until SIGINT; destroy it cleanly; return a process exit code."""
-    # SIGINT arrives as KeyboardInterrupt with the context still valid, so close() can still publish
+    """Spin a node until SIGINT/SIGTERM; destroy it cleanly; return a process exit code.
+
+    The signal only sets a flag (no KeyboardInterrupt raised inside a callback); the loop sees it
+    within one short spin, then ``close()`` may still publish before the context shuts down.
+    """
     rclpy.init(args=sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     node = None
     try:
         node = factory()
-        executor = SingleThreadedExecutor()
+        executor = _FastExecutor()
         executor.add_node(node)
-        while rclpy.ok():  # short waits so SIGINT (a Python-level KeyboardInterrupt) is seen promptly
+        while rclpy.ok() and not stop.is_set():
             executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         pass
     except ConfigError as err:
         print(f"configuration error: {err}", file=sys.stderr)

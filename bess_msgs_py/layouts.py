@@ -24,8 +24,10 @@ META_SIZE = 3
 # topic (relative to the node namespace) -> ordered (block name, unit) of a labelled array.
 # "per node" blocks have a variable size given in the layout; scalar blocks have size 1.
 LAYOUTS: dict[str, tuple[tuple[str, str], ...]] = {
-    # plant -> everyone, every iteration: voltages at all nodes
-    "grid/bus_voltage": (("bus_voltage_nodes", "node"), ("bus_voltage_pu", "pu")),
+    # plant -> everyone, every iteration: voltages at all nodes, the loss (eq. 13 and physical) and the
+    # BESS regulation cost of eq. (23) for the setpoints applied in that iteration
+    "grid/bus_voltage": (("bus_voltage_nodes", "node"), ("bus_voltage_pu", "pu"), ("loss_eq13_pu", "pu"),
+                         ("loss_physical_pu", "pu"), ("regulation_cost_pu", "pu")),
     # plant -> one zone's controller, every iteration: what that controller may measure
     "grid/zone_measurement": (("zone_nodes", "node"), ("bus_voltage_pu", "pu"),
                               ("p_base_pu", "pu"), ("q_base_pu", "pu"), ("energy_puh", "puh")),

@@ -244,17 +244,23 @@ class BusVoltage:
     stamp_s: float
     bus_voltage_nodes: list[int]
     bus_voltage_pu: np.ndarray
+    loss_eq13_pu: float
+    loss_physical_pu: float
+    regulation_cost_pu: float
 
     def to_msg(self):
         return encode("grid/bus_voltage", self.period, self.iteration, self.stamp_s,
-                      [self.bus_voltage_nodes, self.bus_voltage_pu])
+                      [self.bus_voltage_nodes, self.bus_voltage_pu, self.loss_eq13_pu, self.loss_physical_pu,
+                       self.regulation_cost_pu])
 
     @classmethod
     def from_msg(cls, msg, topic: str, valid_nodes: set[int] | None = None) -> BusVoltage:
         d = decode("grid/bus_voltage", msg, topic)
         nodes = _nodes(d.blocks["bus_voltage_nodes"], topic, valid_nodes)
         _same_size(topic, len(nodes), bus_voltage_pu=d.blocks["bus_voltage_pu"])
-        return cls(d.period, d.iteration, d.stamp_s, nodes, d.blocks["bus_voltage_pu"].copy())
+        b = d.blocks
+        return cls(d.period, d.iteration, d.stamp_s, nodes, b["bus_voltage_pu"].copy(), float(b["loss_eq13_pu"][0]),
+                   float(b["loss_physical_pu"][0]), float(b["regulation_cost_pu"][0]))
 
 
 @dataclass(frozen=True)

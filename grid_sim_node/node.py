@@ -1,6 +1,8 @@
 """The plant as a managed ROS 2 node: power flow + BESS fleet, sim-time master (/clock), round keeper.
 
-Per period ``t`` (sim time ``t * period_s``; iteration ``k`` adds ``k`` ms so every round has its own stamp):
+Per period ``t`` (sim time ``t * period_s``; the stamp of iteration ``k``'s messages adds ``k`` ms so every
+round has its own stamp; ``/clock`` ticks at the start and the end of each period, not per iteration,
+because every tick wakes every node):
 
 - distributed: publish ``grid/zone_<N>/measurement`` (t, 0) with the period data; then for each
   k = 1, 2, ...: wait for all setpoints (t, k); if k > 1 and every controller's figures of update
@@ -163,6 +165,7 @@ class GridSimNode(LifecycleNode):
         self.last: tuple[np.ndarray, np.ndarray, PlantMeasurement] | None = None
         p_base, q_base = static_injections(self.cfg) if self.case == "static" else minute_injections(self.cfg, t)
         self.plant.set_operating_point(p_base, q_base)
+        self.problem = period_problem(self.cfg, p_base, q_base, self.plant.energy_puh)
         stamp = self._stamp(0)
         self._publish_clock(stamp)
         k_units = len(self.bess_nodes)
@@ -176,10 +179,14 @@ class GridSimNode(LifecycleNode):
             self.state_pub.publish(msg.to_msg())
         else:
             self.k = 1
-            v0 = self.plant.measure(np.zeros(k_units), np.zeros(k_units)).voltage_pu
-            self._publish_zones(0, stamp, v0)
+            self._publish_zones(0, stamp, self.plant.measure(np.zeros(k_units), np.zeros(k_units)))
 
-    def _publish_zones(self, k: int, stamp: float, voltage: np.ndarray) -> None:
+    def _regulation_cost(self, p_applied: np.ndarray) -> float:
+        """Eq. (23) for the period's problem and the applied active power."""
+        return objective_terms(self.problem, 0.0, self.r_bb, p_applied)[0]
+
+    def _publish_zones(self, k: int, stamp: float, measurement: PlantMeasurement) -> None:
+        voltage = measurement.voltage_pu
         p_base, q_base = self.plant.p_base, self.plant.q_base
         for z, b in enumerate(self.bess_nodes):
             nodes = self.zone_nodes[b]
@@ -187,7 +194,10 @@ class GridSimNode(LifecycleNode):
             msg = ZoneMeasurement(self.t, k, stamp, nodes, voltage[idx + 1], p_base[idx], q_base[idx],
                                   float(self.plant.energy_puh[z]))
             self.zone_pubs[b].publish(msg.to_msg())
-        self.voltage_pub.publish(BusVoltage(self.t, k, stamp, list(range(1, len(voltage) + 1)), voltage).to_msg())
+        flow = measurement.flow
+        self.voltage_pub.publish(BusVoltage(self.t, k, stamp, list(range(1, len(voltage) + 1)), voltage,
+                                            flow.loss_eq13_pu, flow.loss_physical_pu,
+                                            self._regulation_cost(measurement.applied.p_pu)).to_msg())
 
     def _on_setpoint(self, bess_node: int, msg: Float64MultiArray) -> None:
         topic = topics.setpoint(bess_node)
@@ -235,16 +245,14 @@ class GridSimNode(LifecycleNode):
         measurement = self.plant.measure(p, q)
         self.last = (p, q, measurement)
         stamp = self._stamp(k)
-        self._publish_clock(stamp)
-        self._publish_zones(k, stamp, measurement.voltage_pu)
+        self._publish_zones(k, stamp, measurement)
         self.setpoints.pop(k, None)
         self.k = k + 1
 
     def _end_period(self, iterations: int, p: np.ndarray, q: np.ndarray, measurement: PlantMeasurement,
                     converged: bool = True) -> None:
         cfg = self.cfg
-        problem = period_problem(cfg, self.plant.p_base, self.plant.q_base, self.plant.energy_puh)
-        regulation, _ = objective_terms(problem, 0.0, self.r_bb, measurement.applied.p_pu)
+        regulation = self._regulation_cost(measurement.applied.p_pu)
         self.plant.advance(measurement.applied)
         v = measurement.voltage_pu
         stamp = self._stamp(max(iterations, 0)) + ITERATION_STAMP_S / 2

@@ -17,6 +17,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from bess_dist_ctrl import runs
+from bess_dist_ctrl.problem import objective_terms, period_problem
 from bess_msgs_py.layouts import META_LABEL, META_SIZE
 from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
@@ -56,7 +57,7 @@ class FixtureOptions:
     namespace: str = ""
     drop_topics: tuple[str, ...] = ()  # topic suffixes not written
     loss_scale: float = 1.0  # multiplies loss_eq13_pu in grid/period_summary
-    loss_per_iteration: bool = False  # add a loss_eq13_pu block to grid/bus_voltage
+    loss_per_iteration: bool = True  # grid/bus_voltage carries the loss blocks, as the plant node writes them
     storage: StoragePlugin = StoragePlugin.MCAP
     reverse_blocks: bool = False  # write the labelled blocks in reverse order
 
@@ -117,7 +118,7 @@ def _recording_runner(cfg: SystemConfig, mode: str, soc_initial: float) -> tuple
 
     def recording(p: np.ndarray, q: np.ndarray):
         m = measure(p, q)
-        seen.append((m.voltage_pu.copy(), m.flow.loss_eq13_pu))
+        seen.append((m.voltage_pu.copy(), m.flow.loss_eq13_pu, m.flow.loss_physical_pu, m.applied.p_pu.copy()))
         return m
 
     runner.plant.measure = recording  # type: ignore[method-assign]
@@ -139,11 +140,15 @@ def _write_period(bag: _BagWriter, cfg: SystemConfig, period: int, t_ns: int, ou
     p_full, q_full = np.r_[0.0, p_base], np.r_[0.0, q_base]  # node 1 (the slack) has no injection
     iterations = list(range(1, len(seen) + 1)) if per_iteration else [max(outcome.iterations, 1)]
     voltages = seen if per_iteration else [seen[-1]]
-    for i, (it, (v, loss)) in enumerate(zip(iterations, voltages, strict=True)):
+    problem = period_problem(cfg, p_base, q_base, energy_before)
+    idx = bess_nodes - 2
+    r_bb = Feeder(cfg.buses).r_columns(idx)[idx]
+    for i, (it, (v, loss, loss_physical, p_applied)) in enumerate(zip(iterations, voltages, strict=True)):
         t_ns += ITERATION_NS
         blocks = [("bus_voltage_nodes", "node", nodes), ("bus_voltage_pu", "pu", v)]
         if bag.opts.loss_per_iteration:
-            blocks.append(("loss_eq13_pu", "pu", np.array([loss])))
+            blocks += [("loss_eq13_pu", "pu", np.array([loss])), ("loss_physical_pu", "pu", np.array([loss_physical])),
+                       ("regulation_cost_pu", "pu", objective_terms(problem, 0.0, r_bb, p_applied)[0])]
         bag.f64("grid/bus_voltage", t_ns, period, it, stamp, blocks)
         for z, node in enumerate(cfg.bess.nodes):
             zone = np.asarray(cfg.zones[node])

@@ -101,10 +101,10 @@ def test_figures_written_as_png_and_report_embeds_them(compared):
     out, messages = compared
     pngs = sorted(out.glob("fig*.png"))
     keys = {p.name.split("_")[0] for p in pngs}
-    assert keys == {f"fig{i:02d}" for i in range(1, 14)} - {"fig04"}
+    assert keys == {f"fig{i:02d}" for i in range(1, 14)}
     for png in pngs:
         assert png.read_bytes()[:8] == PNG_MAGIC and png.stat().st_size > 5000
-    assert any("Fig 4" in m and "grid/bus_voltage" in m for m in messages)
+    assert not any("Fig 4" in m for m in messages)
     page = (out / "report.html").read_text()
     assert page.count("data:image/png;base64,") == len(pngs)
     assert "static_distributed" in page and "system.yaml" in page
@@ -128,12 +128,20 @@ def test_block_order_namespace_and_sqlite_do_not_matter(tmp_path, cfg, compared)
     out, _ = compared
     bag = tmp_path / "static_distributed"
     write_static_bag(bag, cfg, "distributed", FixtureOptions(namespace="feeder_a", reverse_blocks=True,
-                                                             storage=StoragePlugin.SQLITE3, loss_per_iteration=True))
+                                                             storage=StoragePlugin.SQLITE3))
     out2 = tmp_path / "out"
     messages = compare([bag], out2)
     assert read_table(out2)["static_distributed"]["ploss_pu"] == read_table(out)["static_distributed"]["ploss_pu"]
     assert (out2 / "fig04_loss_convergence.png").read_bytes()[:8] == PNG_MAGIC
     assert not any("Fig 4" in m for m in messages)
+
+
+def test_bag_without_per_iteration_loss_skips_fig4_with_a_message(tmp_path, cfg):
+    bag = tmp_path / "static_distributed"
+    write_static_bag(bag, cfg, "distributed", FixtureOptions(loss_per_iteration=False))
+    messages = compare([bag], tmp_path / "out")
+    assert not (tmp_path / "out" / "fig04_loss_convergence.png").exists()
+    assert any("Fig 4" in m and "grid/bus_voltage" in m for m in messages)
 
 
 def test_missing_topic_is_named_with_skipped_outputs(tmp_path, cfg, bags):

@@ -101,8 +101,8 @@ def test_two_feeders_in_one_graph_do_not_cross_talk(cfg, tmp_path):
     check_static_bag(cfg, bag_b, "centralized", "/feeder_b")
     topics_a = set(read_bag(bag_a))
     assert all(t.startswith("/feeder_a/") for t in topics_a), topics_a
-    # the clocks are separate: feeder A's bag holds exactly its own 1 + 117 + 1 clock ticks
-    assert len(read_bag(bag_a)["/feeder_a/clock"]) == run_static(cfg, "distributed").iterations + 2
+    # the clocks are separate: feeder A's bag holds exactly its own two ticks (period start and end)
+    assert len(read_bag(bag_a)["/feeder_a/clock"]) == 2
 
 
 def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(cfg):
