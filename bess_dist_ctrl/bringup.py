@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -171,7 +172,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mode", choices=("distributed", "centralized", "none"), required=True)
     ap.add_argument("--case", choices=("static", "day"), required=True)
-    ap.add_argument("--bag", required=True, help="output bag directory (must not exist)")
+    ap.add_argument("--bag", required=True, help="output bag directory (must not exist, unless --overwrite)")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing bag directory at --bag")
     ap.add_argument("--namespace", default="")
     ap.add_argument("--plant", choices=("lindistflow", "distflow"), default="lindistflow")
     ap.add_argument("--periods", type=int, default=0, help="run only the first N periods (0 = whole case)")
@@ -182,9 +184,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    if Path(args.bag).exists():
-        print(f"bringup: bag {args.bag} exists already", file=sys.stderr)
+    bag = Path(args.bag)
+    if bag.exists() and not args.overwrite:
+        print(f"bringup: bag {args.bag} exists already (pass --overwrite to replace it)", file=sys.stderr)
         return 2
+    if bag.exists():
+        if not (bag / "metadata.yaml").exists():
+            print(f"bringup: {args.bag} is not a bag directory; not replacing it", file=sys.stderr)
+            return 2
+        shutil.rmtree(bag)
     Path(args.bag).parent.mkdir(parents=True, exist_ok=True)
     rclpy.init(args=["--ros-args"], signal_handler_options=SignalHandlerOptions.NO)
     bringup = Bringup(args)
