@@ -17,7 +17,7 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from bess_msgs_py.layouts import META_LABEL, META_SIZE
+from bess_msgs_py.layouts import META_LABEL, META_SIZE, LabelledArray
 
 SUMMARY = "grid/period_summary"
 BUS_VOLTAGE = "grid/bus_voltage"
@@ -31,17 +31,7 @@ class BagError(RuntimeError):
     """A bag cannot be read (missing, truncated or corrupt)."""
 
 
-@dataclass(frozen=True)
-class Labelled:
-    """One labelled array message: the meta fields and its named blocks."""
-
-    period: int
-    iteration: int
-    stamp_s: float
-    blocks: dict[str, np.ndarray]
-
-    def scalar(self, name: str) -> float:
-        return float(self.blocks[name][0])
+Labelled = LabelledArray
 
 
 def parse_labelled(msg: object) -> Labelled:

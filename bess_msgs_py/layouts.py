@@ -18,6 +18,10 @@ typed dataclasses and back.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numpy as np
+
 META_LABEL = "meta:period,iteration,stamp_s"
 META_SIZE = 3
 
@@ -45,3 +49,17 @@ LAYOUTS: dict[str, tuple[tuple[str, str], ...]] = {
                             ("bess_nodes", "node"), ("p_applied_pu", "pu"), ("q_applied_pu", "pu"),
                             ("soc", "fraction")),
 }
+
+
+@dataclass(frozen=True)
+class LabelledArray:
+    """One labelled array split into its meta fields and its named blocks."""
+
+    period: int
+    iteration: int
+    stamp_s: float
+    blocks: dict[str, np.ndarray]
+
+    def scalar(self, name: str) -> float:
+        """The single value of a scalar block."""
+        return float(self.blocks[name][0])

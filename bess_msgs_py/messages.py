@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bess_msgs_py.layouts import LAYOUTS, META_LABEL, META_SIZE
+from bess_msgs_py.layouts import LAYOUTS, META_LABEL, META_SIZE, LabelledArray
 
 
 class MessageRejected(ValueError):  # noqa: N818 - the name the brief and callers use
@@ -52,15 +52,7 @@ def encode(layout: str, period: int, iteration: int, stamp_s: float, blocks: Seq
     return msg
 
 
-@dataclass(frozen=True)
-class Decoded:
-    period: int
-    iteration: int
-    stamp_s: float
-    blocks: dict[str, np.ndarray]
-
-
-def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> Decoded:
+def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> LabelledArray:
     """Check a labelled array against ``layout`` and split it into blocks; raise :class:`MessageRejected`."""
     names = LAYOUTS[layout]
     dims = list(msg.layout.dim)
@@ -87,7 +79,7 @@ def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> Decod
             raise MessageRejected(topic, f"block '{name}' is not finite")
         blocks[name] = values
         pos += int(dim.size)
-    return Decoded(int(period), int(iteration), float(stamp), blocks)
+    return LabelledArray(int(period), int(iteration), float(stamp), blocks)
 
 
 def _nodes(values: np.ndarray, topic: str, valid: set[int] | None, what: str = "node") -> list[int]:
