@@ -32,22 +32,27 @@ def main() -> int:
         print(f"  {name:>12}: Ploss {e['ploss_pu']:.5f} p.u., ratio {e['ratio']:.3f}, "
               f"Vmax {e['vmax_pu']:.4f}, violations {100 * e['violation_fraction']:.1f}%{extra}")
     print("== in-process 24-hour study", flush=True)
-    day = day_study(cfg, "lindistflow", out / "day")
+    day = day_study(cfg, "lindistflow", out / "day", progress=sys.stderr.isatty())
     (out / "day_summary.json").write_text(json.dumps(day, indent=2))
     for name in ("no_bess", "centralized", "distributed"):
         e = day[name]
         print(f"  {name:>12}: {e['energy_loss_mwh']:.4f} MWh lost, {e['overvoltage_minutes']} min > 1.05 p.u., "
               f"SoC {e['soc_min']:.2f}..{e['soc_max']:.2f}")
     bags = []
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
     for case in ("static", "day"):
         for mode in ("distributed", "centralized", "none"):
             bag = ROOT / "bags" / f"{case}_{mode}"
-            print(f"== ROS 2 run: {case} / {mode} -> {bag.relative_to(ROOT)}", flush=True)
+            log = logs / f"{case}_{mode}.log"
+            print(f"== ROS 2 run: {case} / {mode} -> {bag.relative_to(ROOT)} (node logs: {log.relative_to(ROOT)})",
+                  flush=True)
             cmd = [sys.executable, "-m", "bess_dist_ctrl.bringup", "--mode", mode, "--case", case,
                    "--bag", str(bag), "--overwrite"]
-            done = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+            with open(log, "w") as err:
+                done = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True)
             if done.returncode != 0:
-                print(f"bringup failed for {case}/{mode} (exit {done.returncode})", file=sys.stderr)
+                print(f"bringup failed for {case}/{mode} (exit {done.returncode}); see {log}", file=sys.stderr)
                 return done.returncode
             print("  " + done.stdout.strip().splitlines()[-1])
             bags.append(str(bag))
