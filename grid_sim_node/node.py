@@ -53,6 +53,7 @@ from grid_sim_node.scenario import minute_injections, static_injections
 MODES = ("none", "centralized", "distributed")
 ITERATION_STAMP_S = 1e-3
 START_SETTLE_S = 0.5
+UNCONTROLLED_PACE_S = 0.005
 
 
 class GridSimNode(LifecycleNode):
@@ -145,9 +146,7 @@ class GridSimNode(LifecycleNode):
             return
         self._start_timer.cancel()
         self.destroy_timer(self._start_timer)
-        self.wall_start = time.perf_counter()
-        self.total_iterations = 0
-        self._begin_period(0)
+        self._start_case()
 
     def _stamp(self, k: int) -> float:
         return self.t * self.cfg.control.period_s + k * ITERATION_STAMP_S
@@ -169,17 +168,37 @@ class GridSimNode(LifecycleNode):
         stamp = self._stamp(0)
         self._publish_clock(stamp)
         k_units = len(self.bess_nodes)
-        if self.mode == "none":
-            zeros = np.zeros(k_units)
-            self._end_period(0, zeros, zeros, self.plant.measure(zeros, zeros))
-        elif self.mode == "centralized":
+        if self.mode == "centralized":
             self.k = 1
             msg = GridState(t, 0, stamp, list(range(2, self.cfg.buses.n_nodes + 1)), p_base, q_base,
                             self.bess_nodes, self.plant.energy_puh.copy())
             self.state_pub.publish(msg.to_msg())
-        else:
+        elif self.mode == "distributed":
             self.k = 1
             self._publish_zones(0, stamp, self.plant.measure(np.zeros(k_units), np.zeros(k_units)))
+
+    def _start_case(self) -> None:
+        """Period 0. Without controllers, a steady-clock timer paces one period per tick (a loop in one
+        callback would starve the executor and outrun the recorder's reliable history)."""
+        self.wall_start = time.perf_counter()
+        self.total_iterations = 0
+        if self.mode == "none":
+            self._next_uncontrolled = 0
+            self._pace_timer = self.create_timer(UNCONTROLLED_PACE_S, self._uncontrolled_period,
+                                                 clock=Clock(clock_type=ClockType.STEADY_TIME))
+        else:
+            self._begin_period(0)
+
+    def _uncontrolled_period(self) -> None:
+        """One period with zero BESS setpoints (mode ``none``)."""
+        if self.done or not self.active:
+            return
+        zeros = np.zeros(len(self.bess_nodes))
+        self._begin_period(self._next_uncontrolled)
+        self._next_uncontrolled += 1
+        self._end_period(0, zeros, zeros, self.plant.measure(zeros, zeros))
+        if self.done:
+            self._pace_timer.cancel()
 
     def _regulation_cost(self, p_applied: np.ndarray) -> float:
         """Eq. (23) for the period's problem and the applied active power."""
@@ -282,7 +301,8 @@ class GridSimNode(LifecycleNode):
             "v_max_pu": float(v.max()), "v_min_pu": float(v.min()), "plant_clipped_units": clipped,
             "rejected_messages": self.rejected, "held_units": sorted(self.held)}))
         if self.t + 1 < self.n_periods:
-            self._begin_period(self.t + 1)
+            if self.mode != "none":  # mode none is paced by its timer
+                self._begin_period(self.t + 1)
         else:
             self.done = True
             seconds = time.perf_counter() - self.wall_start

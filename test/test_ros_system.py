@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from ros_helpers import ROOT, Probe, read_bag, ros_env, run_bringup, start_bringup, wait_active
 
-from bess_dist_ctrl.runs import run_static
+from bess_dist_ctrl.runs import run_day, run_static
 from bess_msgs_py.messages import PeriodSummary, Setpoint
 from grid_sim_node.battery import active_power_bounds
 from grid_sim_node.config import load_system
@@ -233,3 +233,15 @@ def test_none_mode_runs_without_controllers(cfg, tmp_path):
     ref = run_static(cfg, "none", plant_model="distflow")
     assert s.iterations == 0 and not s.p_applied_pu.any()
     assert s.v_max_pu == pytest.approx(float(ref.measurement.voltage_pu.max()), abs=1e-12)
+
+
+def test_none_mode_runs_the_whole_day_and_records_every_period(cfg, tmp_path):
+    """Regression: the uncontrolled day once chained 1440 periods recursively and overflowed the stack."""
+    bag = tmp_path / "day_none"
+    summary = run_bringup(bag, "none", case="day", timeout_s=180)
+    assert summary["periods"] == 1440
+    summaries = [PeriodSummary.from_msg(m, "bag") for m in read_bag(bag)["/grid/period_summary"]]
+    assert sorted(s.period for s in summaries) == list(range(1440))
+    ref = run_day(cfg, "none")
+    np.testing.assert_allclose([s.v_max_pu for s in sorted(summaries, key=lambda s: s.period)], ref.v_max_pu,
+                               atol=1e-12)
