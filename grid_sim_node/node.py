@@ -213,6 +213,11 @@ class GridSimNode(LifecycleNode):
             msg = ZoneMeasurement(self.t, k, stamp, nodes, voltage[idx + 1], p_base[idx], q_base[idx],
                                   float(self.plant.energy_puh[z]))
             self.zone_pubs[b].publish(msg.to_msg())
+        self._publish_bus_voltage(k, stamp, measurement)
+
+    def _publish_bus_voltage(self, k: int, stamp: float, measurement: PlantMeasurement) -> None:
+        """grid/bus_voltage: every node voltage and the losses of iteration ``k``."""
+        voltage = measurement.voltage_pu
         flow = measurement.flow
         self.voltage_pub.publish(BusVoltage(self.t, k, stamp, list(range(1, len(voltage) + 1)), voltage,
                                             flow.loss_eq13_pu, flow.loss_physical_pu,
@@ -271,6 +276,8 @@ class GridSimNode(LifecycleNode):
     def _end_period(self, iterations: int, p: np.ndarray, q: np.ndarray, measurement: PlantMeasurement,
                     converged: bool = True) -> None:
         cfg = self.cfg
+        if self.mode != "distributed":  # distributed publishes every iteration's voltages in _publish_zones
+            self._publish_bus_voltage(iterations, self._stamp(iterations), measurement)
         regulation = self._regulation_cost(measurement.applied.p_pu)
         self.plant.advance(measurement.applied)
         v = measurement.voltage_pu
