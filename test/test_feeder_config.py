@@ -86,17 +86,26 @@ def test_bad_config_is_refused_naming_the_field(tmp_path, edit, field):
     assert str(path) in str(err.value)
 
 
-def test_negative_impedance_is_refused(tmp_path):
+def _set_bus_table_cell(tmp_path: Path, line: int, column: str, value: str) -> Path:
+    """Copy the config into ``tmp_path`` with one cell of the bus table replaced; return system.yaml."""
     path = _copy_config(tmp_path)
     table = tmp_path / "feeder_ieee37.csv"
     lines = table.read_text().splitlines()
-    cells = lines[5].split(",")
-    cells[4] = "-0.001"
-    lines[5] = ",".join(cells)
+    col = lines[0].split(",").index(column)
+    cells = lines[line].split(",")
+    cells[col] = value
+    lines[line] = ",".join(cells)
     table.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize(("line", "column", "value"), [(5, "r_pu", "-0.001"), (5, "x_pu", "0"),
+                                                        (10, "parent_node", "40")])
+def test_bad_bus_table_cell_is_refused_naming_file_and_field(tmp_path, line, column, value):
+    path = _set_bus_table_cell(tmp_path, line, column, value)
     with pytest.raises(ConfigError) as err:
         load_system(path)
-    assert "feeder_ieee37.csv" in str(err.value) and "r_pu" in err.value.field
+    assert "feeder_ieee37.csv" in str(err.value) and column in err.value.field
 
 
 def test_profile_of_wrong_length_is_refused(tmp_path):
@@ -106,19 +115,6 @@ def test_profile_of_wrong_length_is_refused(tmp_path):
     with pytest.raises(ConfigError) as err:
         load_system(path)
     assert "profiles_1min.csv" in str(err.value) and "1440" in str(err.value)
-
-
-def test_unknown_bus_in_bus_table_parent_is_refused(tmp_path):
-    path = _copy_config(tmp_path)
-    table = tmp_path / "feeder_ieee37.csv"
-    lines = table.read_text().splitlines()
-    cells = lines[10].split(",")
-    cells[2] = "40"
-    lines[10] = ",".join(cells)
-    table.write_text("\n".join(lines) + "\n")
-    with pytest.raises(ConfigError) as err:
-        load_system(path)
-    assert "parent_node" in err.value.field
 
 
 def test_zone_partition_is_the_derived_voronoi_partition():
