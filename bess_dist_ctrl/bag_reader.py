@@ -30,6 +30,12 @@ _BESS_TOPIC = re.compile(r"(?:^|/)bess/node_(\d+)/")
 class BagError(RuntimeError):
     """A bag cannot be read (missing, truncated or corrupt)."""
 
+    @classmethod
+    def unreadable(cls, path: Path, err: Exception) -> BagError:
+        """The one-line error for a storage failure (rosbags raises many types for truncated/corrupt bags)."""
+        detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        return cls(f"{path}: cannot read bag ({type(err).__name__}: {detail})")
+
 
 Labelled = LabelledArray
 
@@ -182,8 +188,7 @@ def read_run(path: Path | str) -> RunData:
     except BagError:
         raise
     except Exception as err:  # rosbags raises many types for truncated/corrupt storage
-        detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise BagError(f"{path}: cannot read bag ({type(err).__name__}: {detail})") from None
+        raise BagError.unreadable(path, err) from None
     run = RunData(name, path, topics)
     try:
         if summary:

@@ -65,8 +65,7 @@ def load_recording(path: Path | str, topics: Sequence[str] = ()) -> Recording:
             qos = {c.topic: _first_qos(c) for c in conns}
             messages = [Recorded(c.topic, c.msgtype, t, bytes(raw)) for c, t, raw in reader.messages(connections=conns)]
     except Exception as err:  # rosbags raises many types for truncated/corrupt storage
-        detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise BagError(f"{path}: cannot read bag ({type(err).__name__}: {detail})") from None
+        raise BagError.unreadable(path, err) from None
     if not messages:
         raise BagError(f"{path}: no messages on the selected topics {list(topics) or '(all)'}")
     messages.sort(key=lambda m: m.t_ns)
