@@ -75,6 +75,10 @@ class ZoneControllerNode(LifecycleNode):
         self.agent = ZoneAgent(self.model, step_rule(cfg, mode))
         self.neighbours = [cfg.bess.nodes[z] for z in self.model.neighbour_zones]
         self.neighbour_zone = {cfg.bess.nodes[z]: z for z in self.model.neighbour_zones}
+        # node numbers each neighbour's packet must carry: its nodes adjacent to this zone
+        self.expected_from = {nb: {int(v) + 2 for v, z in zip(self.model.remote_nodes, self.model.remote_zone,
+                                                               strict=True) if z == zone}
+                              for nb, zone in self.neighbour_zone.items()}
         self.zone_nodes = self.model.node_numbers
         self.valid_nodes = set(range(1, cfg.buses.n_nodes + 1))
         self.timeout_s = float(self.get_parameter("neighbour_timeout_s").value)
@@ -182,6 +186,9 @@ class ZoneControllerNode(LifecycleNode):
         topic = topics.multipliers(nb)
         try:
             mm = Multipliers.from_msg(msg, topic, self.valid_nodes)
+            lacking = self.expected_from[nb] - set(mm.boundary_nodes)
+            if lacking:
+                raise MessageRejected(topic, f"lacks boundary nodes {sorted(lacking)} adjacent to this zone")
             if mm.period < self.period:  # speculative packet of a period that has ended: not an error
                 self.stats["late_packets"] = self.stats.get("late_packets", 0) + 1
                 return
@@ -208,8 +215,7 @@ class ZoneControllerNode(LifecycleNode):
         for nb in self.neighbours:
             mm = got.get(nb) or self.last_packet.get(nb)
             if mm is None:  # never heard of: zero multipliers at its boundary
-                nodes = [int(v) + 2 for v, z in zip(self.model.remote_nodes, self.model.remote_zone, strict=True)
-                         if z == self.neighbour_zone[nb]]
+                nodes = sorted(self.expected_from[nb])
                 packets[self.neighbour_zone[nb]] = (nodes, np.zeros((2, len(nodes))))
             else:
                 packets[self.neighbour_zone[nb]] = mm.packet()
