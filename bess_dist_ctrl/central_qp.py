@@ -78,7 +78,7 @@ class CentralizedSolver:
         k = len(self.bess_index)
         self.r_b = feeder.r_columns(self.bess_index)  # (m, k)
         self.x_b = feeder.x_columns(self.bess_index)
-        self.r_bb = self.r_b[self.bess_index]
+        self.r_bb = self.r_b[self.bess_index]  # = feeder.r_block(bess_index), from the columns already solved
         self.x_bb = self.x_b[self.bess_index]
         self.curvature = 1.0 + k_weight * period_h**2
         self.k_weight = k_weight

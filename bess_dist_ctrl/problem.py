@@ -69,9 +69,10 @@ def period_problem(cfg: SystemConfig, p_base: np.ndarray, q_base: np.ndarray, en
     )
 
 
-def objective_terms(problem: PeriodProblem, loss_eq13_pu: float, r_bb: np.ndarray,
-                    p_bess: np.ndarray) -> tuple[float, float]:
-    """Return (regulation cost EF of eq. 23, total loss LS + EF) for given BESS active power."""
+def regulation_cost(problem: PeriodProblem, r_bb: np.ndarray, p_bess: np.ndarray) -> float:
+    """BESS regulation cost EF of eq. (23), ``K w^T R_bb w`` with ``w = e + dT P``, for given active power.
+
+    ``r_bb`` is R restricted to the BESS nodes (:meth:`grid_sim_node.feeder.Feeder.r_block`).
+    """
     w = problem.energy_gap + problem.period_h * np.asarray(p_bess)
-    regulation = float(problem.k_weight * w @ r_bb @ w)
-    return regulation, loss_eq13_pu + regulation
+    return float(problem.k_weight * w @ r_bb @ w)

@@ -15,7 +15,7 @@ import numpy as np
 from bess_dist_ctrl.central_qp import CentralizedSolver
 from bess_dist_ctrl.distributed import DistributedController, IterationRecord
 from bess_dist_ctrl.dual_ascent import ACCELERATED, PAPER_EXACT, StepRule
-from bess_dist_ctrl.problem import PeriodProblem, objective_terms, period_problem
+from bess_dist_ctrl.problem import PeriodProblem, period_problem, regulation_cost
 from bess_dist_ctrl.zones import build_zone_models
 from grid_sim_node.config import MINUTES_PER_DAY, SystemConfig
 from grid_sim_node.feeder import Feeder
@@ -65,7 +65,9 @@ class ModeRunner:
         self.mode = mode
         self.plant = Plant(cfg, feeder, plant_model, soc_initial)
         bess_index = np.asarray(cfg.bess.nodes) - 2
-        self.central = CentralizedSolver(feeder, bess_index, cfg.soc_weight_k, cfg.control.period_h)
+        self.r_bb = feeder.r_block(bess_index)  # for the regulation cost of eq. (23), every mode
+        self.central = (CentralizedSolver(feeder, bess_index, cfg.soc_weight_k, cfg.control.period_h)
+                        if mode == "centralized" else None)
         self.distributed = (DistributedController(build_zone_models(cfg, feeder), step_rule(cfg, mode))
                             if mode in ("distributed", "paper_exact") else None)
 
@@ -81,6 +83,7 @@ class ModeRunner:
             p, q, iterations, converged = np.zeros(k), np.zeros(k), 0, True
             measurement = plant.measure(p, q)
         elif self.mode == "centralized":
+            assert self.central is not None
             sol = self.central.solve(problem)
             measurement = plant.measure(sol.p_pu, sol.q_pu)
             p, q, iterations, converged, ms = sol.p_pu, sol.q_pu, 1, not sol.elastic, sol.solve_ms
@@ -91,7 +94,7 @@ class ModeRunner:
                                                 c.stop_primal_residual_pu, record=record)
             p, q, iterations, converged, measurement, history = (res.p_pu, res.q_pu, res.iterations, res.converged,
                                                                   res.measurement, res.history)
-        regulation, _ = objective_terms(problem, 0.0, self.central.r_bb, measurement.applied.p_pu)
+        regulation = regulation_cost(problem, self.r_bb, measurement.applied.p_pu)
         plant.advance(measurement.applied)
         return PeriodOutcome(measurement.applied.p_pu.copy(), measurement.applied.q_pu.copy(), measurement,
                              iterations, converged, regulation, ms, history)

@@ -80,6 +80,10 @@ class Feeder:
         """Columns of R for the given reduced node indices, as an (m, k) array."""
         return self._columns(self.r, nodes_reduced)
 
+    def r_block(self, nodes_reduced: np.ndarray) -> np.ndarray:
+        """R restricted to the given reduced node indices (rows and columns), as a (k, k) array."""
+        return self.r_columns(nodes_reduced)[nodes_reduced]
+
     def x_columns(self, nodes_reduced: np.ndarray) -> np.ndarray:
         """Columns of X for the given reduced node indices, as an (m, k) array."""
         return self._columns(self.x, nodes_reduced)

@@ -32,8 +32,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import BatteryState
 from std_msgs.msg import Float64MultiArray
 
-from bess_dist_ctrl.central_qp import CentralizedSolver
-from bess_dist_ctrl.problem import objective_terms, period_problem
+from bess_dist_ctrl.problem import period_problem, regulation_cost
 from bess_dist_ctrl.ros_common import CASES, OK, WARN, declare_common, diagnostic, load_config
 from bess_msgs_py import topics
 from bess_msgs_py.messages import (
@@ -96,8 +95,7 @@ class GridSimNode(LifecycleNode):
         feeder = Feeder(cfg.buses)
         soc0 = cfg.static.soc_initial if self.case == "static" else cfg.day_soc_initial
         self.plant = Plant(cfg, feeder, model, soc0)
-        self.r_bb = CentralizedSolver(feeder, np.asarray(cfg.bess.nodes) - 2, cfg.soc_weight_k,
-                                      cfg.control.period_h).r_bb
+        self.r_bb = feeder.r_block(np.asarray(cfg.bess.nodes) - 2)
         self.bess_nodes = list(cfg.bess.nodes)
         self.held: dict[int, tuple[float, float]] = {}  # BESS node -> (P, Q) held for a deactivated controller
         self.zone_nodes = {b: [v for v in cfg.zones[b] if v > 1] for b in self.bess_nodes}
@@ -202,7 +200,7 @@ class GridSimNode(LifecycleNode):
 
     def _regulation_cost(self, p_applied: np.ndarray) -> float:
         """Eq. (23) for the period's problem and the applied active power."""
-        return objective_terms(self.problem, 0.0, self.r_bb, p_applied)[0]
+        return regulation_cost(self.problem, self.r_bb, p_applied)
 
     def _publish_zones(self, k: int, stamp: float, measurement: PlantMeasurement) -> None:
         voltage = measurement.voltage_pu

@@ -17,7 +17,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from bess_dist_ctrl import runs
-from bess_dist_ctrl.problem import objective_terms, period_problem
+from bess_dist_ctrl.problem import period_problem, regulation_cost
 from bess_msgs_py.layouts import META_LABEL, META_SIZE
 from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
@@ -142,13 +142,13 @@ def _write_period(bag: _BagWriter, cfg: SystemConfig, period: int, t_ns: int, ou
     voltages = seen if per_iteration else [seen[-1]]
     problem = period_problem(cfg, p_base, q_base, energy_before)
     idx = bess_nodes - 2
-    r_bb = Feeder(cfg.buses).r_columns(idx)[idx]
+    r_bb = Feeder(cfg.buses).r_block(idx)
     for i, (it, (v, loss, loss_physical, p_applied)) in enumerate(zip(iterations, voltages, strict=True)):
         t_ns += ITERATION_NS
         blocks = [("bus_voltage_nodes", "node", nodes), ("bus_voltage_pu", "pu", v)]
         if bag.opts.loss_per_iteration:
             blocks += [("loss_eq13_pu", "pu", np.array([loss])), ("loss_physical_pu", "pu", np.array([loss_physical])),
-                       ("regulation_cost_pu", "pu", objective_terms(problem, 0.0, r_bb, p_applied)[0])]
+                       ("regulation_cost_pu", "pu", regulation_cost(problem, r_bb, p_applied))]
         bag.f64("grid/bus_voltage", t_ns, period, it, stamp, blocks)
         for z, node in enumerate(cfg.bess.nodes):
             zone = np.asarray(cfg.zones[node])
