@@ -122,7 +122,8 @@ class Bringup:
 
     def run(self) -> dict[str, object]:
         node = rclpy.create_node("bringup", namespace=self.ns or None)
-        node.create_subscription(Float64MultiArray, topics.PERIOD_SUMMARY, self._on_summary, topics.ROUND_QOS)
+        node.create_subscription(Float64MultiArray, topics.PERIOD_SUMMARY, self._on_summary, topics.ROUND_QOS,
+                                 raw=True)
         t0 = time.monotonic()
         try:
             managed = self.start()
@@ -147,7 +148,7 @@ class Bringup:
                 "iterations_max": int(max(iterations, default=0)),
                 "startup_s": round(t_active - t0, 3), "run_s": round(t_done - t_active, 3), "exit_codes": codes}
 
-    def _on_summary(self, msg: Float64MultiArray) -> None:
+    def _on_summary(self, msg: bytes) -> None:
         s = PeriodSummary.from_msg(msg, topics.PERIOD_SUMMARY)
         self.summaries[s.period] = s
 

@@ -49,7 +49,8 @@ class CentralControllerNode(LifecycleNode):
         self.sp_pubs = {b: self.create_publisher(Float64MultiArray, topics.setpoint(b), topics.ROUND_QOS)
                         for b in self.bess_nodes}
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
-        self.create_subscription(Float64MultiArray, topics.GRID_STATE, self._on_state, topics.ROUND_QOS)
+        self.create_subscription(Float64MultiArray, topics.GRID_STATE, self._on_state, topics.ROUND_QOS,
+                                 raw=True)
         self.expected_nodes = list(range(2, cfg.buses.n_nodes + 1))
         return TransitionCallbackReturn.SUCCESS
 
@@ -61,10 +62,10 @@ class CentralControllerNode(LifecycleNode):
         """Hold every BESS at P = Q = 0 (always within the limits) and stop answering."""
         self.active = False
         for pub in self.sp_pubs.values():
-            pub.publish(Setpoint(max(self.last_period, 0), 0, 0.0, 0.0, 0.0, 0.0, 0.0).to_msg())
+            pub.publish(Setpoint(max(self.last_period, 0), 0, 0.0, 0.0, 0.0, 0.0, 0.0).to_cdr())
         return TransitionCallbackReturn.SUCCESS
 
-    def _on_state(self, msg: Float64MultiArray) -> None:
+    def _on_state(self, msg: bytes) -> None:
         if not self.active:
             return
         try:
@@ -82,7 +83,7 @@ class CentralControllerNode(LifecycleNode):
         lim = limit_setpoints(cfg.bess, st.energy_puh, sol.p_pu, sol.q_pu, cfg.control.period_h)
         for z, b in enumerate(self.bess_nodes):
             self.sp_pubs[b].publish(Setpoint(st.period, 1, st.stamp_s, float(lim.p_pu[z]), float(lim.q_pu[z]),
-                                             0.0, 0.0).to_msg())
+                                             0.0, 0.0).to_cdr())
         self.last_period = st.period
         level = WARN if sol.elastic or lim.clipped.any() or self.rejected else OK
         self.diag_pub.publish(diagnostic(self, level, "period solved", {

@@ -86,10 +86,11 @@ class ZoneControllerNode(LifecycleNode):
         self.sp_pub = self.create_publisher(Float64MultiArray, topics.setpoint(bess_node), topics.ROUND_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
         self.create_subscription(Float64MultiArray, topics.zone_measurement(bess_node), self._on_measurement,
-                                 topics.ROUND_QOS)
+                                 topics.ROUND_QOS, raw=True)
         for nb in self.neighbours:
             self.create_subscription(Float64MultiArray, topics.multipliers(nb),
-                                     lambda msg, nb=nb: self._on_multipliers(nb, msg), topics.ROUND_QOS)
+                                     lambda msg, nb=nb: self._on_multipliers(nb, msg), topics.ROUND_QOS,
+                                     raw=True)
         self.create_timer(0.2, self._check_neighbours, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.period = -1
         self.waiting = 0  # iteration whose setpoint is due (neighbour packets awaited)
@@ -113,7 +114,7 @@ class ZoneControllerNode(LifecycleNode):
         self.active = False
         p, q = self.agent.limit(0.0, 0.0) if self.data is not None else (0.0, 0.0)
         stamp = self.get_clock().now().nanoseconds * 1e-9
-        self.sp_pub.publish(Setpoint(max(self.period, 0), 0, stamp, p, q, 0.0, 0.0).to_msg())
+        self.sp_pub.publish(Setpoint(max(self.period, 0), 0, stamp, p, q, 0.0, 0.0).to_cdr())
         self.diag_pub.publish(diagnostic(self, WARN, "deactivated: holding safe setpoint",
                                          {"p_setpoint_pu": p, "q_setpoint_pu": q}))
         return TransitionCallbackReturn.SUCCESS
@@ -123,7 +124,7 @@ class ZoneControllerNode(LifecycleNode):
         self.rejected += 1
         self.get_logger().warn(f"rejected: {err}")
 
-    def _on_measurement(self, msg: Float64MultiArray) -> None:
+    def _on_measurement(self, msg: bytes) -> None:
         topic = topics.zone_measurement(self.bess_node)
         if not self.active:
             return
@@ -154,7 +155,7 @@ class ZoneControllerNode(LifecycleNode):
             nxt = m.iteration + 1
         self.waiting = nxt
         self.stamp = m.stamp_s
-        self.mult_pub.publish(self._own_multipliers(nxt).to_msg())
+        self.mult_pub.publish(self._own_multipliers(nxt).to_cdr())
         self.wait_since = time.monotonic()
         self._try_compute()
 
@@ -182,7 +183,7 @@ class ZoneControllerNode(LifecycleNode):
         values = self.agent.boundary_multipliers()
         return Multipliers(self.period, k, self.stamp, self.model.boundary_node_numbers, values[0], values[1])
 
-    def _on_multipliers(self, nb: int, msg: Float64MultiArray) -> None:
+    def _on_multipliers(self, nb: int, msg: bytes) -> None:
         topic = topics.multipliers(nb)
         try:
             mm = Multipliers.from_msg(msg, topic, self.valid_nodes)
@@ -224,7 +225,7 @@ class ZoneControllerNode(LifecycleNode):
         p, q = self.agent.limit(it.p_setpoint_pu, it.q_setpoint_pu)  # belt and braces: never out of limits
         if abs(p - raw_p) > CLIP_TOL or abs(q - raw_q) > CLIP_TOL:
             self.stats["clipped"] += 1
-        self.sp_pub.publish(Setpoint(self.period, self.waiting, self.stamp, p, q, *self.report).to_msg())
+        self.sp_pub.publish(Setpoint(self.period, self.waiting, self.stamp, p, q, *self.report).to_cdr())
         self.packets.pop(key, None)
         self._computed = key  # ``waiting`` stays until the measurement of this round arrives
 

@@ -9,12 +9,14 @@ count rejections and report them in diagnostics; they never act on a rejected me
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
+from typing import ClassVar
 
 import numpy as np
 
+from bess_msgs_py import cdr
 from bess_msgs_py.layouts import LAYOUTS, META_LABEL, META_SIZE, LabelledArray
 
 
@@ -33,53 +35,96 @@ def _ros_types() -> tuple[type, type]:
     return Float64MultiArray, MultiArrayDimension
 
 
-def encode(layout: str, period: int, iteration: int, stamp_s: float, blocks: Sequence[Sequence[float] | float]):
-    """Build a labelled Float64MultiArray for ``layout`` from its blocks, in layout order."""
-    float_array, dimension = _ros_types()
+@lru_cache(maxsize=256)
+def _dims(layout: str, sizes: tuple[int, ...]) -> cdr.Dims:
+    """The (label, size, stride) dimensions of ``layout`` with block sizes ``sizes``."""
+    return ((META_LABEL, META_SIZE, META_SIZE),
+            *((f"{name}:{unit}", n, n) for (name, unit), n in zip(LAYOUTS[layout], sizes, strict=True)))
+
+
+def _flatten(layout: str, period: int, iteration: int, stamp_s: float,
+             blocks: Sequence[Sequence[float] | float]) -> tuple[cdr.Dims, np.ndarray]:
+    """The (label, size, stride) dimensions and the flat data of a labelled array, in layout order."""
     names = LAYOUTS[layout]
     if len(blocks) != len(names):
         raise ValueError(f"{layout}: expected {len(names)} blocks, got {len(blocks)}")
+    parts = [(float(period), float(iteration), float(stamp_s))]
+    for block in blocks:
+        parts.append((float(block),) if isinstance(block, float | int) else np.asarray(block, dtype=float).ravel())
+    return _dims(layout, tuple(len(b) for b in parts[1:])), np.concatenate(parts)
+
+
+def encode(layout: str, period: int, iteration: int, stamp_s: float, blocks: Sequence[Sequence[float] | float]):
+    """Build a labelled rclpy Float64MultiArray for ``layout`` from its blocks, in layout order."""
+    float_array, dimension = _ros_types()
+    dims, data = _flatten(layout, period, iteration, stamp_s, blocks)
     msg = float_array()
-    dims = [dimension(label=META_LABEL, size=META_SIZE, stride=META_SIZE)]
-    data = [float(period), float(iteration), float(stamp_s)]
-    for (name, unit), block in zip(names, blocks, strict=True):
-        values = np.atleast_1d(np.asarray(block, dtype=float)).ravel()
-        dims.append(dimension(label=f"{name}:{unit}", size=len(values), stride=len(values)))
-        data.extend(values.tolist())
-    msg.layout.dim = dims
+    msg.layout.dim = [dimension(label=label, size=size, stride=stride) for label, size, stride in dims]
     msg.layout.data_offset = 0
-    msg.data = data
+    msg.data = data.tolist()
     return msg
 
 
-def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> LabelledArray:
-    """Check a labelled array against ``layout`` and split it into blocks; raise :class:`MessageRejected`."""
+def encode_cdr(layout: str, period: int, iteration: int, stamp_s: float,
+               blocks: Sequence[Sequence[float] | float]) -> bytes:
+    """The same labelled array as :func:`encode`, serialised (CDR bytes for ``Publisher.publish``)."""
+    dims, data = _flatten(layout, period, iteration, stamp_s, blocks)
+    return cdr.encode(dims, data)
+
+
+@lru_cache(maxsize=256)
+def _block_plan(layout: str, dims: cdr.Dims, allow_inf: tuple[str, ...]) -> tuple[tuple, int, np.ndarray] | str:
+    """How to split data of ``dims`` into the blocks of ``layout``: ((name, start, stop), ...), the
+    expected length and the mask of values that must be finite; or the reason the dims do not fit."""
     names = LAYOUTS[layout]
-    dims = list(msg.layout.dim)
-    if len(dims) != len(names) + 1 or dims[0].label != META_LABEL or dims[0].size != META_SIZE:
-        raise MessageRejected(topic, f"layout does not match '{layout}'")
-    data = np.asarray(msg.data, dtype=float)
-    expected = sum(int(d.size) for d in dims)
-    if len(data) != expected or msg.layout.data_offset != 0:
-        raise MessageRejected(topic, f"wrong length: {len(data)} values for a layout of {expected}")
-    if np.isnan(data).any():
-        raise MessageRejected(topic, "contains NaN")
-    period, iteration, stamp = data[:3]
-    if not (period >= 0 and iteration >= 0 and period == int(period) and iteration == int(iteration)
-            and math.isfinite(stamp)):
-        raise MessageRejected(topic, "bad meta (period, iteration, stamp)")
-    blocks: dict[str, np.ndarray] = {}
+    if len(dims) != len(names) + 1 or dims[0][0] != META_LABEL or dims[0][1] != META_SIZE:
+        return f"layout does not match '{layout}'"
+    slices = []
     pos = META_SIZE
-    allow = set(allow_inf)
-    for (name, unit), dim in zip(names, dims[1:], strict=True):
-        if dim.label != f"{name}:{unit}":
-            raise MessageRejected(topic, f"block '{dim.label}' where '{name}:{unit}' was expected")
-        values = data[pos:pos + int(dim.size)]
-        if name not in allow and not np.isfinite(values).all():
-            raise MessageRejected(topic, f"block '{name}' is not finite")
-        blocks[name] = values
-        pos += int(dim.size)
-    return LabelledArray(int(period), int(iteration), float(stamp), blocks)
+    must_be_finite = [np.ones(META_SIZE, dtype=bool)]
+    for (name, unit), (label, size, _) in zip(names, dims[1:], strict=True):
+        if label != f"{name}:{unit}":
+            return f"block '{label}' where '{name}:{unit}' was expected"
+        slices.append((name, pos, pos + size))
+        must_be_finite.append(np.full(size, name not in allow_inf))
+        pos += size
+    return tuple(slices), pos, np.concatenate(must_be_finite)
+
+
+def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> LabelledArray:
+    """Check a labelled array against ``layout`` and split it into blocks; raise :class:`MessageRejected`.
+
+    ``msg`` is a Float64MultiArray (rclpy or rosbags) or its serialised CDR bytes (``raw=True``
+    subscriptions).
+    """
+    if isinstance(msg, bytes | bytearray | memoryview):
+        try:
+            view = cdr.decode(msg)
+        except cdr.MalformedCdrError as err:
+            raise MessageRejected(topic, f"not a serialised Float64MultiArray: {err}") from err
+        dims, data_offset, data = view.dims, view.data_offset, view.data
+    else:
+        dims = tuple((d.label, int(d.size), int(d.stride)) for d in msg.layout.dim)
+        data_offset, data = msg.layout.data_offset, np.asarray(msg.data, dtype=float)
+    plan = _block_plan(layout, dims, tuple(allow_inf))
+    if isinstance(plan, str):
+        raise MessageRejected(topic, plan)
+    slices, expected, must_be_finite = plan
+    if len(data) != expected or data_offset != 0:
+        raise MessageRejected(topic, f"wrong length: {len(data)} values for a layout of {expected}")
+    finite = np.isfinite(data)
+    if not finite.all():
+        if np.isnan(data).any():
+            raise MessageRejected(topic, "contains NaN")
+        for name, start, stop in slices:
+            if not finite[start:stop][must_be_finite[start:stop]].all():
+                raise MessageRejected(topic, f"block '{name}' is not finite")
+    period, iteration, stamp = data[0], data[1], data[2]
+    if not (finite[:META_SIZE].all() and period >= 0 and iteration >= 0 and period == int(period)
+            and iteration == int(iteration)):
+        raise MessageRejected(topic, "bad meta (period, iteration, stamp)")
+    return LabelledArray(int(period), int(iteration), float(stamp),
+                         {name: data[start:stop] for name, start, stop in slices})
 
 
 def _nodes(values: np.ndarray, topic: str, valid: set[int] | None, what: str = "node") -> list[int]:
@@ -103,13 +148,35 @@ def check_fresh(topic: str, key: tuple[int, int], current: tuple[int, int]) -> N
         raise MessageRejected(topic, f"stale: (period, iteration) {key} is older than {current}")
 
 
+class _Labelled:
+    """Shared encoding of the typed labelled arrays: subclasses set ``LAYOUT`` and ``_blocks()``."""
+
+    LAYOUT: ClassVar[str]
+    period: int
+    iteration: int
+    stamp_s: float
+
+    def _blocks(self) -> list:
+        raise NotImplementedError
+
+    def to_msg(self):
+        """An rclpy ``std_msgs/Float64MultiArray``."""
+        return encode(self.LAYOUT, self.period, self.iteration, self.stamp_s, self._blocks())
+
+    def to_cdr(self) -> bytes:
+        """The same message serialised (CDR bytes), for ``Publisher.publish`` without a message object."""
+        return encode_cdr(self.LAYOUT, self.period, self.iteration, self.stamp_s, self._blocks())
+
+
 @dataclass(frozen=True)
-class Setpoint:
+class Setpoint(_Labelled):
     """bess/setpoint: one BESS's setpoint and the figures of the dual update before it.
 
     ``max_voltage_change_pu``/``primal_residual_pu`` are what ``ZoneAgent.update`` returned in the
     previous iteration (``+inf`` before the first update of a period; 0 for the centralised node).
     """
+
+    LAYOUT: ClassVar[str] = "bess/setpoint"
 
     period: int
     iteration: int
@@ -119,9 +186,8 @@ class Setpoint:
     max_voltage_change_pu: float
     primal_residual_pu: float
 
-    def to_msg(self):
-        return encode("bess/setpoint", self.period, self.iteration, self.stamp_s,
-                      [self.p_setpoint_pu, self.q_setpoint_pu, self.max_voltage_change_pu, self.primal_residual_pu])
+    def _blocks(self) -> list:
+        return [self.p_setpoint_pu, self.q_setpoint_pu, self.max_voltage_change_pu, self.primal_residual_pu]
 
     @classmethod
     def from_msg(cls, msg, topic: str) -> Setpoint:
@@ -135,8 +201,10 @@ class Setpoint:
 
 
 @dataclass(frozen=True)
-class Multipliers:
+class Multipliers(_Labelled):
     """bess/multipliers: ``nu - dT kappa`` and ``rho`` at a zone's boundary nodes."""
+
+    LAYOUT: ClassVar[str] = "bess/multipliers"
 
     period: int
     iteration: int
@@ -145,9 +213,8 @@ class Multipliers:
     nu_effective: np.ndarray
     rho: np.ndarray
 
-    def to_msg(self):
-        return encode("bess/multipliers", self.period, self.iteration, self.stamp_s,
-                      [self.boundary_nodes, self.nu_effective, self.rho])
+    def _blocks(self) -> list:
+        return [self.boundary_nodes, self.nu_effective, self.rho]
 
     @classmethod
     def from_msg(cls, msg, topic: str, valid_nodes: set[int] | None = None) -> Multipliers:
@@ -163,12 +230,14 @@ class Multipliers:
 
 
 @dataclass(frozen=True)
-class ZoneMeasurement:
+class ZoneMeasurement(_Labelled):
     """grid/zone_measurement: what one zone controller measures (its non-root nodes only).
 
     Iteration 0 starts a period (voltages are those without BESS action); iteration k >= 1 carries
     the voltages measured with the setpoints of iteration k.
     """
+
+    LAYOUT: ClassVar[str] = "grid/zone_measurement"
 
     period: int
     iteration: int
@@ -179,9 +248,8 @@ class ZoneMeasurement:
     q_base_pu: np.ndarray
     energy_puh: float
 
-    def to_msg(self):
-        return encode("grid/zone_measurement", self.period, self.iteration, self.stamp_s,
-                      [self.zone_nodes, self.bus_voltage_pu, self.p_base_pu, self.q_base_pu, self.energy_puh])
+    def _blocks(self) -> list:
+        return [self.zone_nodes, self.bus_voltage_pu, self.p_base_pu, self.q_base_pu, self.energy_puh]
 
     @classmethod
     def from_msg(cls, msg, topic: str, valid_nodes: set[int] | None = None) -> ZoneMeasurement:
@@ -198,8 +266,10 @@ class ZoneMeasurement:
 
 
 @dataclass(frozen=True)
-class GridState:
+class GridState(_Labelled):
     """grid/state: the full period data the centralised controller needs (non-root nodes)."""
+
+    LAYOUT: ClassVar[str] = "grid/state"
 
     period: int
     iteration: int
@@ -210,9 +280,8 @@ class GridState:
     bess_nodes: list[int]
     energy_puh: np.ndarray
 
-    def to_msg(self):
-        return encode("grid/state", self.period, self.iteration, self.stamp_s,
-                      [self.state_nodes, self.p_base_pu, self.q_base_pu, self.bess_nodes, self.energy_puh])
+    def _blocks(self) -> list:
+        return [self.state_nodes, self.p_base_pu, self.q_base_pu, self.bess_nodes, self.energy_puh]
 
     @classmethod
     def from_msg(cls, msg, topic: str, valid_nodes: set[int] | None = None,
@@ -228,8 +297,10 @@ class GridState:
 
 
 @dataclass(frozen=True)
-class BusVoltage:
+class BusVoltage(_Labelled):
     """grid/bus_voltage: every node voltage (node 1 = slack included)."""
+
+    LAYOUT: ClassVar[str] = "grid/bus_voltage"
 
     period: int
     iteration: int
@@ -240,10 +311,9 @@ class BusVoltage:
     loss_physical_pu: float
     regulation_cost_pu: float
 
-    def to_msg(self):
-        return encode("grid/bus_voltage", self.period, self.iteration, self.stamp_s,
-                      [self.bus_voltage_nodes, self.bus_voltage_pu, self.loss_eq13_pu, self.loss_physical_pu,
-                       self.regulation_cost_pu])
+    def _blocks(self) -> list:
+        return [self.bus_voltage_nodes, self.bus_voltage_pu, self.loss_eq13_pu, self.loss_physical_pu,
+                self.regulation_cost_pu]
 
     @classmethod
     def from_msg(cls, msg, topic: str, valid_nodes: set[int] | None = None) -> BusVoltage:
@@ -256,8 +326,10 @@ class BusVoltage:
 
 
 @dataclass(frozen=True)
-class PeriodSummary:
+class PeriodSummary(_Labelled):
     """grid/period_summary: one period after its last iteration (applied P/Q, SoC after the period)."""
+
+    LAYOUT: ClassVar[str] = "grid/period_summary"
 
     period: int
     iteration: int
@@ -273,11 +345,10 @@ class PeriodSummary:
     q_applied_pu: np.ndarray
     soc: np.ndarray
 
-    def to_msg(self):
-        return encode("grid/period_summary", self.period, self.iteration, self.stamp_s,
-                      [self.iterations, self.loss_eq13_pu, self.loss_physical_pu, self.regulation_cost_pu,
-                       self.v_max_pu, self.v_min_pu, self.bess_nodes, self.p_applied_pu, self.q_applied_pu,
-                       self.soc])
+    def _blocks(self) -> list:
+        return [self.iterations, self.loss_eq13_pu, self.loss_physical_pu, self.regulation_cost_pu,
+                self.v_max_pu, self.v_min_pu, self.bess_nodes, self.p_applied_pu, self.q_applied_pu,
+                self.soc]
 
     @classmethod
     def from_msg(cls, msg, topic: str, valid_bess: set[int] | None = None) -> PeriodSummary:

@@ -110,7 +110,8 @@ class GridSimNode(LifecycleNode):
                              for b in self.bess_nodes}
         for b in self.bess_nodes:
             self.create_subscription(Float64MultiArray, topics.setpoint(b),
-                                     lambda msg, b=b: self._on_setpoint(b, msg), topics.ROUND_QOS)
+                                     lambda msg, b=b: self._on_setpoint(b, msg), topics.ROUND_QOS,
+                                     raw=True)
         self.get_logger().info(f"configured: case={self.case} mode={self.mode} plant={model} periods={self.n_periods}")
         return TransitionCallbackReturn.SUCCESS
 
@@ -170,7 +171,7 @@ class GridSimNode(LifecycleNode):
             self.k = 1
             msg = GridState(t, 0, stamp, list(range(2, self.cfg.buses.n_nodes + 1)), p_base, q_base,
                             self.bess_nodes, self.plant.energy_puh.copy())
-            self.state_pub.publish(msg.to_msg())
+            self.state_pub.publish(msg.to_cdr())
         elif self.mode == "distributed":
             self.k = 1
             self._publish_zones(0, stamp, self.plant.measure(np.zeros(k_units), np.zeros(k_units)))
@@ -210,7 +211,7 @@ class GridSimNode(LifecycleNode):
             idx = np.asarray(nodes) - 2
             msg = ZoneMeasurement(self.t, k, stamp, nodes, voltage[idx + 1], p_base[idx], q_base[idx],
                                   float(self.plant.energy_puh[z]))
-            self.zone_pubs[b].publish(msg.to_msg())
+            self.zone_pubs[b].publish(msg.to_cdr())
         self._publish_bus_voltage(k, stamp, measurement)
 
     def _publish_bus_voltage(self, k: int, stamp: float, measurement: PlantMeasurement) -> None:
@@ -219,9 +220,9 @@ class GridSimNode(LifecycleNode):
         flow = measurement.flow
         self.voltage_pub.publish(BusVoltage(self.t, k, stamp, list(range(1, len(voltage) + 1)), voltage,
                                             flow.loss_eq13_pu, flow.loss_physical_pu,
-                                            self._regulation_cost(measurement.applied.p_pu)).to_msg())
+                                            self._regulation_cost(measurement.applied.p_pu)).to_cdr())
 
-    def _on_setpoint(self, bess_node: int, msg: Float64MultiArray) -> None:
+    def _on_setpoint(self, bess_node: int, msg: bytes) -> None:
         topic = topics.setpoint(bess_node)
         try:
             sp = Setpoint.from_msg(msg, topic)
@@ -284,7 +285,7 @@ class GridSimNode(LifecycleNode):
         summary = PeriodSummary(self.t, 0, stamp, iterations, measurement.flow.loss_eq13_pu,
                                 measurement.flow.loss_physical_pu, regulation, float(v.max()), float(v.min()),
                                 self.bess_nodes, measurement.applied.p_pu, measurement.applied.q_pu, self.plant.soc)
-        self.summary_pub.publish(summary.to_msg())
+        self.summary_pub.publish(summary.to_cdr())
         for z, b in enumerate(self.bess_nodes):
             bat = BatteryState()
             bat.header.stamp = self.get_clock().now().to_msg()

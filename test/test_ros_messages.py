@@ -89,3 +89,54 @@ def test_stale_round_is_rejected():
         check_fresh("t", (3, 1), (3, 2))
     with pytest.raises(MessageRejected, match="stale"):
         check_fresh("t", (2, 50), (3, 0))
+
+
+def _all_messages():
+    return [Setpoint(0, 1, 0.0, 0.1, -0.2, math.inf, 3.0),
+            Multipliers(2, 3, 1.5, [4, 5], np.array([1.0, 2.0]), np.array([3.0, 4.0])),
+            Multipliers(2, 3, 1.5, [], np.array([]), np.array([])),
+            ZoneMeasurement.from_msg(zone_msg(), "t", NODES),
+            GridState(0, 0, 0.0, [2, 3], np.array([0.1, 0.2]), np.array([0.0, 0.1]), [9], np.array([0.7])),
+            PeriodSummary(5, 0, 300.5, 17, 0.02, 0.021, 0.003, 1.04, 0.98, [9, 10], np.array([0.1, 0.2]),
+                          np.array([0.0, -0.1]), np.array([0.5, 0.6]))]
+
+
+def _same(a, b) -> bool:
+    return all(np.array_equal(x, y) for x, y in zip(a._blocks(), b._blocks(), strict=True)) and \
+        (a.period, a.iteration, a.stamp_s) == (b.period, b.iteration, b.stamp_s)
+
+
+def test_cdr_bytes_are_the_float64_multi_array_that_rclpy_and_rosbags_read():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from rosbags.typesys import Stores, get_typestore
+    from std_msgs.msg import Float64MultiArray
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    for m in _all_messages():
+        raw = m.to_cdr()
+        assert deserialize_message(raw, Float64MultiArray) == m.to_msg()
+        seen = store.deserialize_cdr(raw, "std_msgs/msg/Float64MultiArray")
+        assert [d.label for d in seen.layout.dim] == [d.label for d in m.to_msg().layout.dim]
+        assert _same(type(m).from_msg(seen, "t"), m)
+        # rclpy's own serialisation (its padding bytes are not zeroed) decodes to the same message
+        assert _same(type(m).from_msg(serialize_message(m.to_msg()), "t"), m)
+        assert _same(type(m).from_msg(raw, "t"), m)
+
+
+def test_malformed_cdr_is_rejected_naming_the_topic():
+    raw = Setpoint(0, 1, 0.0, 0.1, 0.2, 0.0, 0.0).to_cdr()
+    for bad in (raw[:-8], raw[:10], b"\x01\x00" + raw[2:], raw[:4] + b"\xff\xff\xff\x7f" + raw[8:], b""):
+        with pytest.raises(MessageRejected, match="bess/node_9/setpoint"):
+            Setpoint.from_msg(bad, "bess/node_9/setpoint")
+
+
+def test_same_length_message_with_another_layout_is_not_taken_for_a_known_one():
+    good = Setpoint(0, 1, 0.0, 0.1, 0.2, 0.0, 0.0).to_cdr()
+    Setpoint.from_msg(good, "t")  # the decoder now knows this prefix
+    relabelled = good.replace(b"p_setpoint_pu:pu", b"p_setpoint_pu:MW")
+    assert len(relabelled) == len(good)
+    with pytest.raises(MessageRejected, match="p_setpoint_pu:MW"):
+        Setpoint.from_msg(relabelled, "t")
+    nan = Setpoint(0, 1, 0.0, math.nan, 0.2, 0.0, 0.0).to_cdr()
+    with pytest.raises(MessageRejected, match="NaN"):
+        Setpoint.from_msg(nan, "t")
