@@ -16,7 +16,8 @@ Step rules:
 - ``paper_exact``: projected gradient ascent with the constant scalar steps of (43)-(50);
 - ``accelerated`` (default): per-node steps from the inverse diagonal of the dual Hessian
   (``1 / (R_jj / c + X_jj)`` for voltages), zone-block steps for the equality multipliers (the
-  agent inverts the Laplacian block of its own zone), and Nesterov momentum with adaptive restart.
+  agent inverts the Laplacian block of its own zone), and Nesterov momentum with adaptive restart,
+  carried over from one control period to the next (``momentum_across_periods``).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ class StepRule:
 
     mode: str = ACCELERATED
     scale: float = 0.45
+    momentum_across_periods: bool = True
     paper_theta: float = 0.01
     paper_eta: float = 0.01
     paper_mu: float = 0.01
@@ -157,10 +159,16 @@ class ZoneAgent:
 
     # --- period ------------------------------------------------------------------------------
     def begin_period(self, data: ZonePeriodData) -> None:
-        """Start a control period; multipliers are kept (warm start), momentum is reset."""
+        """Start a control period; multipliers are kept (warm start).
+
+        The Nesterov momentum is kept too if ``rule.momentum_across_periods``: from one minute to the
+        next the optimum drifts with PV and load, and the momentum carries that drift into the new
+        period (the adaptive restart drops it where the drift turns). Otherwise it is reset.
+        """
         self.period = data
-        self._t = 1.0
-        self._y_prev = self.y.stacked()
+        if not self.rule.momentum_across_periods:
+            self._t = 1.0
+            self._y_prev = self.y.stacked()
         self._v_prev = None
         self._build_steps(data)
         nz = len(self.model.nodes)

@@ -46,6 +46,7 @@ control:
   stop_primal_residual_pu: 1.0e-3     # and the Lagrangian minimiser meets its equalities and bounds to this
   max_iterations: 300
   step_scale: 0.45                    # accelerated mode: fraction of the Jacobi / zone-block step
+  momentum_across_periods: true       # accelerated mode: keep the Nesterov momentum from one minute to the next
   paper_step_theta: 1.0               # paper_exact mode: constant scalar steps of eqs. (43)-(50), the largest
   paper_step_eta: 1.0e-4              # that keep plain ascent stable on this feeder (1 / max diag R^-1 ~ 4e-4)
   paper_step_mu: 1.0e-4

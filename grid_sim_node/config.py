@@ -84,6 +84,7 @@ class ControlSettings:
     stop_primal_residual_pu: float
     max_iterations: int
     step_scale: float
+    momentum_across_periods: bool
     paper_step_theta: float
     paper_step_eta: float
     paper_step_mu: float
@@ -136,6 +137,13 @@ def _number(tree: Mapping[str, Any], path: str, file: Path, *, positive: bool = 
     if (low is not None and value < low) or (high is not None and value > high):
         raise ConfigError(file, path, f"expected a number in [{low}, {high}], got {value!r}")
     return float(value)
+
+
+def _flag(tree: Mapping[str, Any], path: str, file: Path) -> bool:
+    value = _get(tree, path, file)
+    if not isinstance(value, bool):
+        raise ConfigError(file, path, f"expected true or false, got {value!r}")
+    return value
 
 
 def _node_list(tree: Mapping[str, Any], path: str, file: Path, n_nodes: int) -> tuple[int, ...]:
@@ -296,6 +304,7 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
         stop_primal_residual_pu=_number(tree, c + "stop_primal_residual_pu", file, positive=True),
         max_iterations=int(_number(tree, c + "max_iterations", file, low=1, high=100000)),
         step_scale=_number(tree, c + "step_scale", file, positive=True),
+        momentum_across_periods=_flag(tree, c + "momentum_across_periods", file),
         paper_step_theta=_number(tree, c + "paper_step_theta", file, positive=True),
         paper_step_eta=_number(tree, c + "paper_step_eta", file, positive=True),
         paper_step_mu=_number(tree, c + "paper_step_mu", file, positive=True),

@@ -169,3 +169,27 @@ def test_distributed_controller_is_driven_through_the_plant(cfg, feeder):
         assert np.all(np.abs(q) <= cfg.bess.q_max_pu + 1e-12)
         # near-full batteries may not charge beyond SoC max in one period
         assert np.all(problem.energy_puh - problem.period_h * p <= problem.energy_max + 1e-12)
+
+
+def test_momentum_carried_across_minutes_saves_iterations_and_keeps_the_optimum(cfg):
+    """Evening (PV gone, load ramping): the drift of the optimum is carried by the momentum into each new minute."""
+    from bess_dist_ctrl.runs import ModeRunner
+    from grid_sim_node.feeder import Feeder
+
+    results = {}
+    for carry in (False, True):
+        c = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, momentum_across_periods=carry))
+        runner = ModeRunner(c, Feeder(c.buses), "distributed", "lindistflow", 0.5)
+        central = ModeRunner(c, Feeder(c.buses), "centralized", "lindistflow", 0.5)
+        its, gaps = [], []
+        for t in range(1050, 1140):  # evening; the first 30 minutes only leave the cold start behind
+            out = runner.run_period(*minute_injections(c, t))
+            ref = central.run_period(*minute_injections(c, t))
+            if t < 1080:
+                continue
+            its.append(out.iterations)
+            gaps.append(np.max(np.abs(out.p_pu - ref.p_pu)))
+            assert out.converged
+        results[carry] = (sum(its), max(gaps))
+    assert results[True][0] < 0.8 * results[False][0]
+    assert results[True][1] < 5e-3 and results[False][1] < 5e-3

@@ -76,6 +76,7 @@ def _edit(path: Path, edit) -> None:
     (lambda t: t["zones"].__setitem__(33, [29, 30, 31, 33, 34, 35, 36, 37]), "zones"),  # 32 uncovered
     (lambda t: (t["zones"].__setitem__(9, [4, 6, 9]), t["zones"][25].extend([5, 7, 8])), "zones.9"),
     (lambda t: t["voltage_limits_pu"].__setitem__("lower", 1.1), "voltage_limits_pu"),
+    (lambda t: t["control"].__setitem__("momentum_across_periods", "yes"), "control.momentum_across_periods"),
 ])
 def test_bad_config_is_refused_naming_the_field(tmp_path, edit, field):
     path = _copy_config(tmp_path)
