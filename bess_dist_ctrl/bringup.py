@@ -38,6 +38,8 @@ from grid_sim_node.config import DEFAULT_SYSTEM_FILE, load_system
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS_DIR = ROOT / "config" / "ros"
+RECORDER_NICE = 10
+SUPERVISOR_NICE = 10
 
 
 def node_command(module: str, name: str, namespace: str, params: dict[str, object], params_file: str) -> list[str]:
@@ -65,18 +67,22 @@ class Bringup:
         full = 1 if args.case == "static" else 1440
         self.n_periods = args.periods or full
 
-    def _spawn(self, module: str, name: str, params: dict[str, object], params_file: str) -> None:
+    def _spawn(self, module: str, name: str, params: dict[str, object], params_file: str, nice: int = 0) -> None:
         base = {"config_file": self.args.config}
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         cmd = node_command(module, name, self.ns, {**base, **params}, params_file)
-        proc = subprocess.Popen(cmd, env=env, stdout=sys.stderr, stderr=sys.stderr, start_new_session=True)
+        proc = subprocess.Popen(cmd, env=env, stdout=sys.stderr, stderr=sys.stderr, start_new_session=True,
+                                preexec_fn=(lambda: os.nice(nice)) if nice else None)
         self.procs.append((name, proc))
 
     def start(self) -> list[str]:
         """Spawn all processes; return the managed node names in activation order."""
         a = self.args
-        self._spawn("bess_dist_ctrl.recorder", "recorder", {"bag": str(Path(a.bag).resolve())}, "recorder.yaml")
+        # the recorder is not part of any round: it runs at a lower CPU priority and catches up in the
+        # gaps between rounds (its subscriptions keep 1000 messages per topic)
+        self._spawn("bess_dist_ctrl.recorder", "recorder", {"bag": str(Path(a.bag).resolve())}, "recorder.yaml",
+                    nice=RECORDER_NICE)
         managed: list[str] = []
         if a.mode == "distributed":
             for b in self.cfg.bess.nodes:
@@ -127,6 +133,7 @@ class Bringup:
         t0 = time.monotonic()
         try:
             managed = self.start()
+            os.nice(SUPERVISOR_NICE)  # only this process: it waits on the case, it is in no round
             self._spin_until(node, lambda: self._recorder_ready(node), 60.0, "the recorder's subscriptions")
             for name in managed:
                 self.change_state(node, name, Transition.TRANSITION_CONFIGURE)

@@ -12,13 +12,12 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float64MultiArray
 
 from bess_dist_ctrl.central_qp import CentralizedSolver
 from bess_dist_ctrl.problem import period_problem
-from bess_dist_ctrl.ros_common import OK, WARN, declare_common, diagnostic, load_config, run_node
+from bess_dist_ctrl.ros_common import OK, WARN, DiagnosticsPublisher, declare_common, load_config, run_node
 from bess_msgs_py import topics
 from bess_msgs_py.messages import GridState, MessageRejected, Setpoint
 from grid_sim_node.battery import limit_setpoints
@@ -48,7 +47,7 @@ class CentralControllerNode(LifecycleNode):
                                         cfg.control.period_h)
         self.sp_pubs = {b: self.create_publisher(Float64MultiArray, topics.setpoint(b), topics.ROUND_QOS)
                         for b in self.bess_nodes}
-        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.diagnostics = DiagnosticsPublisher(self)
         self.create_subscription(Float64MultiArray, topics.GRID_STATE, self._on_state, topics.ROUND_QOS,
                                  raw=True)
         self.expected_nodes = list(range(2, cfg.buses.n_nodes + 1))
@@ -86,9 +85,9 @@ class CentralControllerNode(LifecycleNode):
                                              0.0, 0.0).to_cdr())
         self.last_period = st.period
         level = WARN if sol.elastic or lim.clipped.any() or self.rejected else OK
-        self.diag_pub.publish(diagnostic(self, level, "period solved", {
+        self.diagnostics.publish(level, "period solved", {
             "period": st.period, "status": sol.status, "elastic": sol.elastic, "solve_ms": sol.solve_ms,
-            "clipped_units": int(lim.clipped.sum()), "rejected_messages": self.rejected}))
+            "clipped_units": int(lim.clipped.sum()), "rejected_messages": self.rejected})
 
 
 def main() -> int:

@@ -24,7 +24,6 @@ import math
 import time
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float64MultiArray
@@ -32,7 +31,7 @@ from std_msgs.msg import Float64MultiArray
 from bess_dist_ctrl.distributed import zone_period_data
 from bess_dist_ctrl.dual_ascent import ZoneAgent, ZonePeriodData
 from bess_dist_ctrl.problem import period_problem
-from bess_dist_ctrl.ros_common import OK, WARN, declare_common, diagnostic, load_config
+from bess_dist_ctrl.ros_common import OK, WARN, DiagnosticsPublisher, declare_common, load_config
 from bess_dist_ctrl.runs import step_rule
 from bess_dist_ctrl.zones import build_zone_models
 from bess_msgs_py import topics
@@ -84,7 +83,7 @@ class ZoneControllerNode(LifecycleNode):
         self.timeout_s = float(self.get_parameter("neighbour_timeout_s").value)
         self.mult_pub = self.create_publisher(Float64MultiArray, topics.multipliers(bess_node), topics.ROUND_QOS)
         self.sp_pub = self.create_publisher(Float64MultiArray, topics.setpoint(bess_node), topics.ROUND_QOS)
-        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.diagnostics = DiagnosticsPublisher(self)
         self.create_subscription(Float64MultiArray, topics.zone_measurement(bess_node), self._on_measurement,
                                  topics.ROUND_QOS, raw=True)
         for nb in self.neighbours:
@@ -115,8 +114,7 @@ class ZoneControllerNode(LifecycleNode):
         p, q = self.agent.limit(0.0, 0.0) if self.data is not None else (0.0, 0.0)
         stamp = self.get_clock().now().nanoseconds * 1e-9
         self.sp_pub.publish(Setpoint(max(self.period, 0), 0, stamp, p, q, 0.0, 0.0).to_cdr())
-        self.diag_pub.publish(diagnostic(self, WARN, "deactivated: holding safe setpoint",
-                                         {"p_setpoint_pu": p, "q_setpoint_pu": q}))
+        self.diagnostics.publish(WARN, "deactivated: holding safe setpoint", {"p_setpoint_pu": p, "q_setpoint_pu": q})
         return TransitionCallbackReturn.SUCCESS
 
     # --- callbacks ---------------------------------------------------------------------------------
@@ -237,23 +235,23 @@ class ZoneControllerNode(LifecycleNode):
             missing = [nb for nb in self.neighbours if nb not in got]
             self.silent.update(missing)
             self.stats["missing_neighbour_events"] += 1
-            self.diag_pub.publish(diagnostic(self, WARN, "missing neighbour multipliers; using last known",
-                                             {"period": self.period, "iteration": self.waiting, "missing": missing}))
+            self.diagnostics.publish(WARN, "missing neighbour multipliers; using last known",
+                                     {"period": self.period, "iteration": self.waiting, "missing": missing})
             self._try_compute(force=True)
 
-    def _publish_period_diagnostics(self) -> None:
+    def _publish_period_diagnostics(self, force: bool = False) -> None:
         s = self.stats
         converged = (self.report[0] < self.cfg.control.stop_voltage_change_pu
                      and self.report[1] < self.cfg.control.stop_primal_residual_pu)
         level = OK if converged and not s["missing_neighbour_events"] and not self.rejected else WARN
-        self.diag_pub.publish(diagnostic(self, level, "period done", {
+        self.diagnostics.publish(level, "period done", {
             "period": self.period, "converged": converged, "max_voltage_change_pu": self.report[0],
-            "primal_residual_pu": self.report[1], "rejected_messages": self.rejected, **s}))
+            "primal_residual_pu": self.report[1], "rejected_messages": self.rejected, **s}, force=force)
 
     def close(self) -> None:
         """Last diagnostics on shutdown."""
         if getattr(self, "period", -1) >= 0:
-            self._publish_period_diagnostics()
+            self._publish_period_diagnostics(force=True)
 
 
 def main() -> int:

@@ -6,7 +6,7 @@ version 9, ``metadata.yaml`` included). Messages are taken as raw CDR bytes from
 
 Topics: the project's topics of the feeder (from the configuration) are subscribed at start-up;
 every 0.5 s the graph is scanned and any further topic in the feeder's namespace (or the remapped
-clock) is added. Round topics are subscribed transient-local so a late match still gets the history.
+clock) is added. The plant starts period 0 only once the recorder is matched on every round topic.
 
 Run: ``python -m bess_dist_ctrl.recorder --ros-args -p bag:=bags/NAME [-r __ns:=/feeder_a]``.
 """
@@ -20,7 +20,7 @@ from pathlib import Path
 
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
@@ -28,21 +28,17 @@ from bess_dist_ctrl.ros_common import declare_common, load_config, run_node
 from bess_msgs_py import topics
 
 ARRAY = "std_msgs/msg/Float64MultiArray"
-ROUND_RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-def project_topics(bess_nodes: list[int]) -> dict[str, tuple[str, bool]]:
-    """Relative topic -> (message type, is a round topic) of one feeder."""
-    out: dict[str, tuple[str, bool]] = {
-        topics.BUS_VOLTAGE: (ARRAY, True), topics.GRID_STATE: (ARRAY, True), topics.PERIOD_SUMMARY: (ARRAY, True),
-        topics.DIAGNOSTICS: ("diagnostic_msgs/msg/DiagnosticArray", False),
-    }
+def project_topics(bess_nodes: list[int]) -> dict[str, str]:
+    """Relative topic -> message type of one feeder."""
+    out = {topics.BUS_VOLTAGE: ARRAY, topics.GRID_STATE: ARRAY, topics.PERIOD_SUMMARY: ARRAY,
+           topics.DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray"}
     for b in bess_nodes:
-        out[topics.zone_measurement(b)] = (ARRAY, True)
-        out[topics.setpoint(b)] = (ARRAY, True)
-        out[topics.multipliers(b)] = (ARRAY, True)
-        out[topics.battery_state(b)] = ("sensor_msgs/msg/BatteryState", True)
+        out[topics.zone_measurement(b)] = ARRAY
+        out[topics.setpoint(b)] = ARRAY
+        out[topics.multipliers(b)] = ARRAY
+        out[topics.battery_state(b)] = "sensor_msgs/msg/BatteryState"
     return out
 
 
@@ -70,8 +66,8 @@ class RecorderNode(Node):
         self.ns = self.get_namespace().rstrip("/")
         self._closed = False
         self._subs = []
-        for rel, (msgtype, is_round) in project_topics(list(cfg.bess.nodes)).items():
-            self._add(self.resolve_topic_name(rel), msgtype, ROUND_RECORD_QOS if is_round else topics.RECORD_QOS)
+        for rel, msgtype in project_topics(list(cfg.bess.nodes)).items():
+            self._add(self.resolve_topic_name(rel), msgtype, topics.RECORD_QOS)
         self._add(self.resolve_topic_name(topics.CLOCK), "rosgraph_msgs/msg/Clock", topics.RECORD_QOS)
         self.create_timer(0.5, self._discover, clock=Clock(clock_type=ClockType.STEADY_TIME))
 

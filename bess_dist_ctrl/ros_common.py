@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 try:  # rclpy >= 7.1 (Jazzy) ships the events executor; it wakes per event instead of rebuilding a wait set
@@ -17,7 +21,9 @@ except ImportError:  # pragma: no cover - older system rclpy
     _FastExecutor = SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
+from bess_msgs_py import topics
 from grid_sim_node.config import DEFAULT_SYSTEM_FILE, ConfigError, SystemConfig, load_system
 
 CASES = ("static", "day")
@@ -26,10 +32,14 @@ CASES = ("static", "day")
 def declare_common(node: Node) -> None:
     """Declare the parameters every node of this project has."""
     node.declare_parameter("config_file", str(DEFAULT_SYSTEM_FILE))
+    node.declare_parameter("diagnostics_period_s", 1.0)  # wall seconds between OK reports (0 = every one)
 
 
 def load_config(node: Node) -> SystemConfig:
     """Load the system file named by the ``config_file`` parameter; raise ConfigError with a clear message."""
+    period_s = node.get_parameter("diagnostics_period_s").value
+    if isinstance(period_s, bool) or not isinstance(period_s, int | float) or not 0 <= period_s < math.inf:
+        raise ConfigError("parameter", "diagnostics_period_s", f"expected seconds >= 0, got {period_s!r}")
     path = node.get_parameter("config_file").get_parameter_value().string_value
     return load_system(path)
 
@@ -50,11 +60,54 @@ WARN = 1
 ERROR = 2
 
 
+class DiagnosticsPublisher:
+    """``diagnostics`` of one node: an OK report at most every ``diagnostics_period_s`` of wall time
+    (diagnostic_updater's 1 Hz convention; a sim-time minute lasts a few milliseconds here), anything
+    not OK at once. Each report counts the OK reports folded into it (``ok_reports_skipped``)."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self.period_s = float(node.get_parameter("diagnostics_period_s").value)  # checked by load_config
+        self.pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self._last = -math.inf
+        self._skipped = 0
+
+    def publish(self, level: int, message: str, values: dict[str, object], force: bool = False) -> bool:
+        """Publish now unless this is an OK report within the period of the last one; True if sent."""
+        now = time.monotonic()
+        if level == OK and not force and now - self._last < self.period_s:
+            self._skipped += 1
+            return False
+        self.pub.publish(diagnostic(self.node, level, message, {**values, "ok_reports_skipped": self._skipped}))
+        self._last = now
+        self._skipped = 0
+        return True
+
+
+STOP_POLL_S = 0.1
+FLUSH_TIMEOUT_S = 5.0
+
+
+def flush_publishers(node: Node, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
+    """Wait (at most ``timeout_s`` in all) until every reliable publisher's messages are acknowledged by
+    all its subscribers, so a lagging recorder still gets the last rounds before this process exits."""
+    end = time.monotonic() + timeout_s
+    acked = True
+    for pub in list(node.publishers):
+        left = max(0.0, end - time.monotonic())
+        acked &= pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+    return acked
+
+
 def run_node(factory: Callable[[], Node]) -> int:
     """Spin a node until SIGINT/SIGTERM; destroy it cleanly; return a process exit code.
 
-    The signal only sets a flag (no KeyboardInterrupt raised inside a callback); the loop sees it
-    within one short spin, then ``close()`` may still publish before the context shuts down.
+    The executor spins inside rclpy (``spin_until_future_complete``), not in a Python loop of
+    ``spin_once`` calls: with the events executor that halves the CPU of every message received
+    (ping-pong: about 145 -> 70 us per round trip). The signal only sets a flag (no
+    KeyboardInterrupt raised inside a callback); a steady-clock timer polls it every
+    ``STOP_POLL_S`` and completes the future the executor waits on; then ``close()`` may still
+    publish before the context shuts down.
     """
     rclpy.init(args=sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
@@ -65,8 +118,15 @@ def run_node(factory: Callable[[], Node]) -> int:
         node = factory()
         executor = _FastExecutor()
         executor.add_node(node)
-        while rclpy.ok() and not stop.is_set():
-            executor.spin_once(timeout_sec=0.1)
+        stopped = Future()
+
+        def _poll_stop() -> None:
+            if (stop.is_set() or not rclpy.ok()) and not stopped.done():
+                stopped.set_result(True)
+
+        node.create_timer(STOP_POLL_S, _poll_stop, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        while rclpy.ok() and not stopped.done():
+            executor.spin_until_future_complete(stopped, timeout_sec=1.0)
     except ExternalShutdownException:
         pass
     except ConfigError as err:
@@ -77,6 +137,7 @@ def run_node(factory: Callable[[], Node]) -> int:
             closer = getattr(node, "close", None)
             if closer is not None:
                 closer()
+            flush_publishers(node)
             node.destroy_node()
         if rclpy.ok():
             rclpy.try_shutdown()

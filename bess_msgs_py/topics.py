@@ -14,10 +14,11 @@ BUS_VOLTAGE = "grid/bus_voltage"
 GRID_STATE = "grid/state"
 PERIOD_SUMMARY = "grid/period_summary"
 
-# Synchronous rounds: nothing may be lost, and a subscriber that matches a little late still gets the
-# first round (transient local); the depth covers many rounds of backlog for the recorder.
-ROUND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Synchronous rounds: nothing may be lost (reliable; the depth covers many rounds of backlog for the
+# recorder). Volatile, not transient local: keeping a history for late joiners costs ~15 % of every
+# message's CPU, and the plant starts period 0 only when every round topic has all its subscribers.
+ROUND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
 # Recorder subscriptions: reliable and deep (it is never part of a round).
 RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)

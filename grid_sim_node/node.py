@@ -1,8 +1,9 @@
 """The plant as a managed ROS 2 node: power flow + BESS fleet, sim-time master (/clock), round keeper.
 
 Per period ``t`` (sim time ``t * period_s``; the stamp of iteration ``k``'s messages adds ``k`` ms so every
-round has its own stamp; ``/clock`` ticks at the start and the end of each period, not per iteration,
-because every tick wakes every node):
+round has its own stamp; ``/clock`` ticks once per period, at its start, and once more at the end of the
+case, not per iteration, because every tick wakes every node; end-of-period messages carry their own
+stamp, half an iteration stamp after the last iteration):
 
 - distributed: publish ``grid/zone_<N>/measurement`` (t, 0) with the period data; then for each
   k = 1, 2, ...: wait for all setpoints (t, k); if k > 1 and every controller's figures of update
@@ -25,7 +26,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray
+from builtin_interfaces.msg import Time as TimeMsg
 from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -33,7 +34,8 @@ from sensor_msgs.msg import BatteryState
 from std_msgs.msg import Float64MultiArray
 
 from bess_dist_ctrl.problem import period_problem, regulation_cost
-from bess_dist_ctrl.ros_common import CASES, OK, WARN, declare_common, diagnostic, load_config
+from bess_dist_ctrl.ros_common import CASES, OK, WARN, DiagnosticsPublisher, declare_common, load_config
+from bess_dist_ctrl.zones import build_zone_models
 from bess_msgs_py import topics
 from bess_msgs_py.messages import (
     BusVoltage,
@@ -99,8 +101,12 @@ class GridSimNode(LifecycleNode):
         self.bess_nodes = list(cfg.bess.nodes)
         self.held: dict[int, tuple[float, float]] = {}  # BESS node -> (P, Q) held for a deactivated controller
         self.zone_nodes = {b: [v for v in cfg.zones[b] if v > 1] for b in self.bess_nodes}
+        self.zone_index = {b: np.asarray(nodes) - 2 for b, nodes in self.zone_nodes.items()}  # into p_base
+        self.all_nodes = list(range(1, cfg.buses.n_nodes + 1))
+        self.neighbour_count = {b: len(m.neighbour_zones)
+                                for b, m in zip(self.bess_nodes, build_zone_models(cfg, feeder), strict=True)}
         self.clock_pub = self.create_publisher(ClockMsg, topics.CLOCK, topics.CLOCK_QOS)
-        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.diagnostics = DiagnosticsPublisher(self)
         self.voltage_pub = self.create_publisher(Float64MultiArray, topics.BUS_VOLTAGE, topics.ROUND_QOS)
         self.summary_pub = self.create_publisher(Float64MultiArray, topics.PERIOD_SUMMARY, topics.ROUND_QOS)
         self.state_pub = self.create_publisher(Float64MultiArray, topics.GRID_STATE, topics.ROUND_QOS)
@@ -126,15 +132,24 @@ class GridSimNode(LifecycleNode):
 
     # --- the case ----------------------------------------------------------------------------------
     def _try_start(self) -> None:
-        """Start period 0 once every round topic is matched by its subscribers (controllers + recorder)."""
+        """Start period 0 once every round topic has all its subscribers (controllers + recorder).
+
+        The round topics are volatile: a message published before its subscriber matched is lost to
+        it, so every topic of the round is checked, the controllers' too.
+        """
         rec = int(self.get_parameter("expected_recorders").value)
-        need_ctrl = 1 if self.mode == "distributed" else 0
-        ok = all(p.get_subscription_count() >= need_ctrl + rec for p in self.zone_pubs.values())
+        distributed = self.mode == "distributed"
+        ok = all(p.get_subscription_count() >= int(distributed) + rec for p in self.zone_pubs.values())
         ok &= self.state_pub.get_subscription_count() >= (1 if self.mode == "centralized" else 0) + rec
-        ok &= self.summary_pub.get_subscription_count() >= rec
+        ok &= all(p.get_subscription_count() >= rec
+                  for p in (self.summary_pub, self.voltage_pub, *self.battery_pubs.values()))
         if self.mode != "none":
-            ok &= all(self.count_publishers(self.resolve_topic_name(topics.setpoint(b))) >= 1
-                      for b in self.bess_nodes)
+            for b in self.bess_nodes:
+                setpoint = self.resolve_topic_name(topics.setpoint(b))
+                ok &= self.count_publishers(setpoint) >= 1 and self.count_subscribers(setpoint) >= 1 + rec
+                if distributed:
+                    ok &= (self.count_subscribers(self.resolve_topic_name(topics.multipliers(b)))
+                           >= self.neighbour_count[b] + rec)
         if not ok:
             self._ready_since = None
             return
@@ -152,8 +167,7 @@ class GridSimNode(LifecycleNode):
 
     def _publish_clock(self, stamp_s: float) -> None:
         msg = ClockMsg()
-        ns = round(stamp_s * 1e9)
-        msg.clock.sec, msg.clock.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
+        msg.clock = _time_msg(stamp_s)
         self.clock_pub.publish(msg)
 
     def _begin_period(self, t: int) -> None:
@@ -208,7 +222,7 @@ class GridSimNode(LifecycleNode):
         p_base, q_base = self.plant.p_base, self.plant.q_base
         for z, b in enumerate(self.bess_nodes):
             nodes = self.zone_nodes[b]
-            idx = np.asarray(nodes) - 2
+            idx = self.zone_index[b]
             msg = ZoneMeasurement(self.t, k, stamp, nodes, voltage[idx + 1], p_base[idx], q_base[idx],
                                   float(self.plant.energy_puh[z]))
             self.zone_pubs[b].publish(msg.to_cdr())
@@ -218,7 +232,7 @@ class GridSimNode(LifecycleNode):
         """grid/bus_voltage: every node voltage and the losses of iteration ``k``."""
         voltage = measurement.voltage_pu
         flow = measurement.flow
-        self.voltage_pub.publish(BusVoltage(self.t, k, stamp, list(range(1, len(voltage) + 1)), voltage,
+        self.voltage_pub.publish(BusVoltage(self.t, k, stamp, self.all_nodes, voltage,
                                             flow.loss_eq13_pu, flow.loss_physical_pu,
                                             self._regulation_cost(measurement.applied.p_pu)).to_cdr())
 
@@ -281,14 +295,13 @@ class GridSimNode(LifecycleNode):
         self.plant.advance(measurement.applied)
         v = measurement.voltage_pu
         stamp = self._stamp(max(iterations, 0)) + ITERATION_STAMP_S / 2
-        self._publish_clock(stamp)
         summary = PeriodSummary(self.t, 0, stamp, iterations, measurement.flow.loss_eq13_pu,
                                 measurement.flow.loss_physical_pu, regulation, float(v.max()), float(v.min()),
                                 self.bess_nodes, measurement.applied.p_pu, measurement.applied.q_pu, self.plant.soc)
         self.summary_pub.publish(summary.to_cdr())
         for z, b in enumerate(self.bess_nodes):
             bat = BatteryState()
-            bat.header.stamp = self.get_clock().now().to_msg()
+            bat.header.stamp = _time_msg(stamp)
             bat.header.frame_id = f"bess_{b}"
             bat.percentage = float(self.plant.soc[z])
             bat.present = True
@@ -302,19 +315,26 @@ class GridSimNode(LifecycleNode):
         level = OK if converged and not violations and not self.rejected else WARN
         if not converged:
             level = WARN
-        self.diag_pub.publish(diagnostic(self, level, "period done", {
+        self.diagnostics.publish(level, "period done", {
             "period": self.t, "iterations": iterations, "converged": converged, "voltage_violations": violations,
             "v_max_pu": float(v.max()), "v_min_pu": float(v.min()), "plant_clipped_units": clipped,
-            "rejected_messages": self.rejected, "held_units": sorted(self.held)}))
+            "rejected_messages": self.rejected, "held_units": sorted(self.held)}, force=self.t + 1 >= self.n_periods)
         if self.t + 1 < self.n_periods:
             if self.mode != "none":  # mode none is paced by its timer
                 self._begin_period(self.t + 1)
         else:
             self.done = True
+            self._publish_clock(stamp)  # sim time reaches the end of the case
             seconds = time.perf_counter() - self.wall_start
-            self.diag_pub.publish(diagnostic(self, OK, "case complete", {
-                "periods": self.n_periods, "total_iterations": self.total_iterations, "seconds": seconds}))
+            self.diagnostics.publish(OK, "case complete", {
+                "periods": self.n_periods, "total_iterations": self.total_iterations, "seconds": seconds}, force=True)
             self.get_logger().info(f"case complete: {self.n_periods} periods in {seconds:.3f} s")
+
+
+def _time_msg(stamp_s: float) -> TimeMsg:
+    """builtin_interfaces/Time of a sim time in seconds."""
+    ns = round(stamp_s * 1e9)
+    return TimeMsg(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
 def main() -> int:

@@ -140,3 +140,45 @@ def test_same_length_message_with_another_layout_is_not_taken_for_a_known_one():
     nan = Setpoint(0, 1, 0.0, math.nan, 0.2, 0.0, 0.0).to_cdr()
     with pytest.raises(MessageRejected, match="NaN"):
         Setpoint.from_msg(nan, "t")
+
+
+class _StubNode:
+    """Just what DiagnosticsPublisher and diagnostic() use of a node."""
+
+    def __init__(self, period_s: float) -> None:
+        from rclpy.clock import Clock
+
+        self.period_s, self.sent, self._clock = period_s, [], Clock()
+
+    def get_parameter(self, name):
+        assert name == "diagnostics_period_s"
+        return type("P", (), {"value": self.period_s})()
+
+    def create_publisher(self, *args):
+        return type("Pub", (), {"publish": lambda _, msg: self.sent.append(msg)})()
+
+    def get_clock(self):
+        return self._clock
+
+    def get_fully_qualified_name(self):
+        return "/bess_ctrl_9"
+
+    def get_name(self):
+        return "bess_ctrl_9"
+
+
+def test_ok_diagnostics_are_throttled_but_warnings_and_forced_reports_go_out_at_once():
+    from bess_dist_ctrl.ros_common import OK, WARN, DiagnosticsPublisher
+
+    node = _StubNode(period_s=3600.0)
+    diag = DiagnosticsPublisher(node)
+    assert diag.publish(OK, "period done", {"period": 0})
+    assert not diag.publish(OK, "period done", {"period": 1})
+    assert not diag.publish(OK, "period done", {"period": 2})
+    assert diag.publish(WARN, "missing neighbour multipliers", {"period": 3})
+    assert diag.publish(OK, "period done", {"period": 4}, force=True)
+    assert [m.status[0].message for m in node.sent] == ["period done", "missing neighbour multipliers", "period done"]
+    skipped = [{kv.key: kv.value for kv in m.status[0].values}["ok_reports_skipped"] for m in node.sent]
+    assert skipped == ["0", "2", "0"]
+    every = DiagnosticsPublisher(_StubNode(period_s=0.0))
+    assert all(every.publish(OK, "period done", {"period": t}) for t in range(5))

@@ -101,7 +101,7 @@ def test_two_feeders_in_one_graph_do_not_cross_talk(cfg, tmp_path):
     check_static_bag(cfg, bag_b, "centralized", "/feeder_b")
     topics_a = set(read_bag(bag_a))
     assert all(t.startswith("/feeder_a/") for t in topics_a), topics_a
-    # the clocks are separate: feeder A's bag holds exactly its own two ticks (period start and end)
+    # the clocks are separate: feeder A's bag holds exactly its own two ticks (period 0 and the end of the case)
     assert len(read_bag(bag_a)["/feeder_a/clock"]) == 2
 
 

@@ -2,6 +2,7 @@
 /**:
   ros__parameters:
     use_sim_time: true          # the plant publishes /clock; its own clock follows it
+    diagnostics_period_s: 1.0   # wall seconds between OK diagnostics reports; warnings go out at once
     case: static                # static | day
     mode: distributed           # none | centralized | distributed (which controllers answer)
     plant_model: lindistflow    # lindistflow | distflow
