@@ -1,6 +1,7 @@
 """Benchmark of the ROS 2 system as real processes (localhost, its own ROS_DOMAIN_ID).
 
-Prints: static distributed end-to-end time after start-up, the 24-hour distributed run time, the
+Prints: the static distributed case after start-up (period 0 to the end, as the plant measured it), the
+24-hour distributed run time, the
 mean wall time of one dual-ascent iteration over DDS (plant -> 7 controllers -> multipliers ->
 setpoints -> plant) minus the in-process time of the same iteration (the DDS round-trip
 overhead), and the 24-hour equivalence with ``runs.run_day`` (max |setpoint difference|).
@@ -28,6 +29,16 @@ from bess_msgs_py.messages import PeriodSummary
 from grid_sim_node.config import load_system
 
 
+def plant_case_seconds(bag: Path) -> float:
+    """Wall seconds from the start of period 0 to the end of the case, as the plant measured them
+    (its "case complete" diagnostic): the case after start-up, without discovery or its settle."""
+    for msg in read_bag(bag)["/diagnostics"]:
+        for status in msg.status:
+            if status.message == "case complete":
+                return float(next(kv.value for kv in status.values if kv.key == "seconds"))
+    raise RuntimeError(f"{bag}: no 'case complete' diagnostic from the plant")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--periods", type=int, default=1440, help="periods of the day case (1440 = 24 h)")
@@ -39,10 +50,11 @@ def main() -> int:
     env = ros_env()
 
     static = run_bringup(out / "static_distributed", "distributed", env=env, timeout_s=300)
+    static_case_s = plant_case_seconds(out / "static_distributed")
     t0 = time.perf_counter()
     ref_static = run_static(cfg, "distributed", record=False)
     in_process_s = time.perf_counter() - t0
-    per_iter_ros_ms = 1e3 * static["run_s"] / static["iterations_total"]
+    per_iter_ros_ms = 1e3 * static_case_s / static["iterations_total"]
     per_iter_local_ms = 1e3 * in_process_s / ref_static.iterations
 
     day = run_bringup(out / "day_distributed", "distributed", case="day", env=env,
@@ -55,7 +67,8 @@ def main() -> int:
     q = np.array([s.q_applied_pu for s in summaries])
     its = np.array([s.iterations for s in summaries])
     result = {
-        "static_end_to_end_s": static["run_s"], "static_startup_s": static["startup_s"],
+        "static_case_s": round(static_case_s, 3), "static_from_activation_s": static["run_s"],
+        "static_startup_s": static["startup_s"],
         "static_iterations": static["iterations_total"],
         "day_periods": day["periods"], "day_distributed_s": day["run_s"], "day_iterations": day["iterations_total"],
         "day_in_process_s": round(ref_day.seconds, 3),
