@@ -39,7 +39,19 @@ from grid_sim_node.config import DEFAULT_SYSTEM_FILE, load_system
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS_DIR = ROOT / "config" / "ros"
 RECORDER_NICE = 10
-SUPERVISOR_NICE = 10
+
+
+def renice(pid: int, nice: int) -> None:
+    """Set the nice value of every thread of process ``pid`` (Linux ``/proc``); best effort."""
+    try:
+        threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return
+    for tid in threads:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except OSError:
+            continue
 
 
 def node_command(module: str, name: str, namespace: str, params: dict[str, object], params_file: str) -> list[str]:
@@ -67,22 +79,18 @@ class Bringup:
         full = 1 if args.case == "static" else 1440
         self.n_periods = args.periods or full
 
-    def _spawn(self, module: str, name: str, params: dict[str, object], params_file: str, nice: int = 0) -> None:
+    def _spawn(self, module: str, name: str, params: dict[str, object], params_file: str) -> None:
         base = {"config_file": self.args.config}
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         cmd = node_command(module, name, self.ns, {**base, **params}, params_file)
-        proc = subprocess.Popen(cmd, env=env, stdout=sys.stderr, stderr=sys.stderr, start_new_session=True,
-                                preexec_fn=(lambda: os.nice(nice)) if nice else None)
+        proc = subprocess.Popen(cmd, env=env, stdout=sys.stderr, stderr=sys.stderr, start_new_session=True)
         self.procs.append((name, proc))
 
     def start(self) -> list[str]:
         """Spawn all processes; return the managed node names in activation order."""
         a = self.args
-        # the recorder is not part of any round: it runs at a lower CPU priority and catches up in the
-        # gaps between rounds (its subscriptions keep 1000 messages per topic)
-        self._spawn("bess_dist_ctrl.recorder", "recorder", {"bag": str(Path(a.bag).resolve())}, "recorder.yaml",
-                    nice=RECORDER_NICE)
+        self._spawn("bess_dist_ctrl.recorder", "recorder", {"bag": str(Path(a.bag).resolve())}, "recorder.yaml")
         managed: list[str] = []
         if a.mode == "distributed":
             for b in self.cfg.bess.nodes:
@@ -95,6 +103,17 @@ class Bringup:
                                                   "periods": a.periods}, "grid_sim.yaml")
         managed.append("grid_sim")
         return managed
+
+    def _lower_priority_of_non_round_processes(self) -> None:
+        """Once every node is active (discovery is done), the recorder and bringup itself step back:
+        neither is part of a round, and on 2 cores the recorder would otherwise take CPU from the plant
+        and the controllers in the middle of one; it catches up between rounds (1000 messages of
+        history per topic). Not earlier: starved during start-up, their discovery lags and service
+        calls time out. Linux: every thread of the recorder; elsewhere nothing changes."""
+        for name, proc in self.procs:
+            if name == "recorder":
+                renice(proc.pid, RECORDER_NICE)
+        renice(os.getpid(), RECORDER_NICE)
 
     def _check_children(self) -> None:
         for name, proc in self.procs:
@@ -133,13 +152,13 @@ class Bringup:
         t0 = time.monotonic()
         try:
             managed = self.start()
-            os.nice(SUPERVISOR_NICE)  # only this process: it waits on the case, it is in no round
             self._spin_until(node, lambda: self._recorder_ready(node), 60.0, "the recorder's subscriptions")
             for name in managed:
                 self.change_state(node, name, Transition.TRANSITION_CONFIGURE)
             for name in managed:
                 self.change_state(node, name, Transition.TRANSITION_ACTIVATE)
             t_active = time.monotonic()
+            self._lower_priority_of_non_round_processes()
             self._spin_until(node, lambda: len(self.summaries) >= self.n_periods, self.args.timeout,
                              "the last period summary")
             t_done = time.monotonic()

@@ -17,7 +17,15 @@ from std_msgs.msg import Float64MultiArray
 
 from bess_dist_ctrl.central_qp import CentralizedSolver
 from bess_dist_ctrl.problem import period_problem
-from bess_dist_ctrl.ros_common import OK, WARN, DiagnosticsPublisher, declare_common, load_config, run_node
+from bess_dist_ctrl.ros_common import (
+    OK,
+    WARN,
+    DiagnosticsPublisher,
+    declare_common,
+    load_config,
+    run_node,
+    wait_for_subscribers,
+)
 from bess_msgs_py import topics
 from bess_msgs_py.messages import GridState, MessageRejected, Setpoint
 from grid_sim_node.battery import limit_setpoints
@@ -54,6 +62,12 @@ class CentralControllerNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Answer periods once the plant and the recorder are matched on every setpoint topic."""
+        rec = int(self.get_parameter("expected_recorders").value)
+        short = wait_for_subscribers(self, {pub: 1 + rec for pub in self.sp_pubs.values()})
+        if short:
+            self.get_logger().error(f"not activating: {short}")
+            return TransitionCallbackReturn.FAILURE
         self.active = True
         return TransitionCallbackReturn.SUCCESS
 

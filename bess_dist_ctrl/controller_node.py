@@ -31,7 +31,14 @@ from std_msgs.msg import Float64MultiArray
 from bess_dist_ctrl.distributed import zone_period_data
 from bess_dist_ctrl.dual_ascent import ZoneAgent, ZonePeriodData
 from bess_dist_ctrl.problem import period_problem
-from bess_dist_ctrl.ros_common import OK, WARN, DiagnosticsPublisher, declare_common, load_config
+from bess_dist_ctrl.ros_common import (
+    OK,
+    WARN,
+    DiagnosticsPublisher,
+    declare_common,
+    load_config,
+    wait_for_subscribers,
+)
 from bess_dist_ctrl.runs import step_rule
 from bess_dist_ctrl.zones import build_zone_models
 from bess_msgs_py import topics
@@ -105,6 +112,12 @@ class ZoneControllerNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Answer rounds once the plant, the neighbours and the recorder are matched on both topics."""
+        rec = int(self.get_parameter("expected_recorders").value)
+        short = wait_for_subscribers(self, {self.mult_pub: len(self.neighbours) + rec, self.sp_pub: 1 + rec})
+        if short:
+            self.get_logger().error(f"not activating: {short}")
+            return TransitionCallbackReturn.FAILURE
         self.active = True
         return TransitionCallbackReturn.SUCCESS
 

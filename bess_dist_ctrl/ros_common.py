@@ -20,6 +20,7 @@ try:  # rclpy >= 7.1 (Jazzy) ships the events executor; it wakes per event inste
 except ImportError:  # pragma: no cover - older system rclpy
     _FastExecutor = SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
@@ -33,13 +34,19 @@ def declare_common(node: Node) -> None:
     """Declare the parameters every node of this project has."""
     node.declare_parameter("config_file", str(DEFAULT_SYSTEM_FILE))
     node.declare_parameter("diagnostics_period_s", 1.0)  # wall seconds between OK reports (0 = every one)
+    node.declare_parameter("expected_recorders", 1)  # recorders every round topic must reach
+    node.declare_parameter("match_timeout_s", 20.0)  # how long activation waits for the round's subscribers
 
 
 def load_config(node: Node) -> SystemConfig:
     """Load the system file named by the ``config_file`` parameter; raise ConfigError with a clear message."""
-    period_s = node.get_parameter("diagnostics_period_s").value
-    if isinstance(period_s, bool) or not isinstance(period_s, int | float) or not 0 <= period_s < math.inf:
-        raise ConfigError("parameter", "diagnostics_period_s", f"expected seconds >= 0, got {period_s!r}")
+    for name in ("diagnostics_period_s", "match_timeout_s"):
+        seconds = node.get_parameter(name).value
+        if isinstance(seconds, bool) or not isinstance(seconds, int | float) or not 0 <= seconds < math.inf:
+            raise ConfigError("parameter", name, f"expected seconds >= 0, got {seconds!r}")
+    recorders = node.get_parameter("expected_recorders").value
+    if isinstance(recorders, bool) or not isinstance(recorders, int) or recorders < 0:
+        raise ConfigError("parameter", "expected_recorders", f"expected an integer >= 0, got {recorders!r}")
     path = node.get_parameter("config_file").get_parameter_value().string_value
     return load_system(path)
 
@@ -82,6 +89,28 @@ class DiagnosticsPublisher:
         self._last = now
         self._skipped = 0
         return True
+
+
+def wait_for_subscribers(node: Node, needs: dict[Publisher, int]) -> str | None:
+    """Block until every publisher has at least its number of *matched* subscribers (DDS level, not
+    just present in the graph), at most ``match_timeout_s``; None, or what fell short.
+
+    The round topics are volatile, so a round message sent before a subscriber matched is lost to it.
+    A node calls this in ``on_activate``: the plant, the neighbours and the recorder have created
+    their subscriptions at configure, so only discovery can still be under way.
+    """
+    timeout_s = float(node.get_parameter("match_timeout_s").value)
+    end = time.monotonic() + timeout_s
+    while True:
+        short = [(pub.topic_name, pub.get_subscription_count(), n) for pub, n in needs.items()
+                 if pub.get_subscription_count() < n]
+        if not short:
+            return None
+        if time.monotonic() > end:
+            topic, got, n = short[0]
+            return (f"{topic}: {got} matched subscribers after {timeout_s:g} s, expected {n} "
+                    f"(plant or neighbours, plus expected_recorders)")
+        time.sleep(0.01)
 
 
 STOP_POLL_S = 0.1

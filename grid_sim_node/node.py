@@ -67,7 +67,6 @@ class GridSimNode(LifecycleNode):
         self.declare_parameter("mode", "distributed")
         self.declare_parameter("plant_model", "lindistflow")
         self.declare_parameter("periods", 0)  # 0 = the whole case
-        self.declare_parameter("expected_recorders", 1)
         self.rejected = 0
         self.active = False
         self.done = False

@@ -116,7 +116,10 @@ def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(
     from grid_sim_node.feeder import Feeder
 
     env = ros_env()
-    good = subprocess.Popen(node_command("bess_dist_ctrl", "bess_ctrl_9", "", {"bess_node": 9}, "controller.yaml"),
+    # no plant, neighbours or recorder: the probe stands in for them (expected_recorders 0)
+    good = subprocess.Popen(node_command("bess_dist_ctrl", "bess_ctrl_9", "",
+                                         {"bess_node": 9, "expected_recorders": 0, "match_timeout_s": 1.0},
+                                         "controller.yaml"),
                             env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     bad = subprocess.Popen(node_command("bess_dist_ctrl", "bess_ctrl_bad", "", {"bess_node": 99}, "controller.yaml"),
                            env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -139,6 +142,11 @@ def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(
                 break
             probe.spin()
         assert subs - infrastructure == expected
+        # nobody listens to its multipliers yet: activating would lose the first rounds, so it refuses
+        assert not probe.change_state("/bess_ctrl_9", Transition.TRANSITION_ACTIVATE)
+        for _ in model.neighbour_zones:  # the probe plays the neighbours
+            probe.node.create_subscription(Float64MultiArray, "/" + topics.multipliers(9), lambda m: None,
+                                           topics.ROUND_QOS)
         assert probe.change_state("/bess_ctrl_9", Transition.TRANSITION_ACTIVATE)
         assert probe.change_state("/bess_ctrl_9", Transition.TRANSITION_DEACTIVATE)
         end = time.monotonic() + 10

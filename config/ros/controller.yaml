@@ -3,6 +3,8 @@
   ros__parameters:
     use_sim_time: true
     diagnostics_period_s: 1.0   # wall seconds between OK diagnostics reports; warnings go out at once
+    expected_recorders: 1       # recorders the round topics must reach before activation succeeds
+    match_timeout_s: 20.0       # how long activation waits for the round's subscribers to match
     bess_node: 0                # 1-based node number of this controller's BESS (required)
     mode: distributed           # distributed (accelerated steps) | paper_exact
     neighbour_timeout_s: 5.0    # steady-clock wait before using a silent neighbour's last packet
