@@ -59,6 +59,7 @@ class _Plan:
 # message length -> the plan of the last message of that length (a topic's layout rarely changes, and
 # the length nearly identifies it); a hit still compares the whole prefix byte for byte
 _PLANS: dict[int, _Plan] = {}
+_MAX_PLANS = 256
 
 
 def _pad(pos: int, align: int) -> int:
@@ -135,5 +136,7 @@ def _parse(raw: bytes) -> ArrayView:
     except (struct.error, UnicodeDecodeError) as err:
         raise MalformedCdrError(str(err)) from err
     if pos + 8 * n_data == len(raw):
+        if len(_PLANS) >= _MAX_PLANS:  # bounded whatever lengths arrive
+            _PLANS.clear()
         _PLANS[len(raw)] = _Plan(raw[:pos], tuple(dims), data_offset, pos, n_data)
     return ArrayView(tuple(dims), data_offset, data)
