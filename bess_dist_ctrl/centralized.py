@@ -21,10 +21,10 @@ from bess_dist_ctrl.ros_common import (
     OK,
     WARN,
     DiagnosticsPublisher,
+    activate_when_matched,
     declare_common,
     load_config,
     run_node,
-    wait_for_subscribers,
 )
 from bess_msgs_py import topics
 from bess_msgs_py.messages import GridState, MessageRejected, Setpoint
@@ -63,13 +63,7 @@ class CentralControllerNode(LifecycleNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Answer periods once the plant and the recorder are matched on every setpoint topic."""
-        rec = int(self.get_parameter("expected_recorders").value)
-        short = wait_for_subscribers(self, {pub: 1 + rec for pub in self.sp_pubs.values()})
-        if short:
-            self.get_logger().error(f"not activating: {short}")
-            return TransitionCallbackReturn.FAILURE
-        self.active = True
-        return TransitionCallbackReturn.SUCCESS
+        return activate_when_matched(self, dict.fromkeys(self.sp_pubs.values(), 1))
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Hold every BESS at P = Q = 0 (always within the limits) and stop answering."""

@@ -35,9 +35,9 @@ from bess_dist_ctrl.ros_common import (
     OK,
     WARN,
     DiagnosticsPublisher,
+    activate_when_matched,
     declare_common,
     load_config,
-    wait_for_subscribers,
 )
 from bess_dist_ctrl.runs import step_rule
 from bess_dist_ctrl.zones import build_zone_models
@@ -113,13 +113,7 @@ class ZoneControllerNode(LifecycleNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Answer rounds once the plant, the neighbours and the recorder are matched on both topics."""
-        rec = int(self.get_parameter("expected_recorders").value)
-        short = wait_for_subscribers(self, {self.mult_pub: len(self.neighbours) + rec, self.sp_pub: 1 + rec})
-        if short:
-            self.get_logger().error(f"not activating: {short}")
-            return TransitionCallbackReturn.FAILURE
-        self.active = True
-        return TransitionCallbackReturn.SUCCESS
+        return activate_when_matched(self, {self.mult_pub: len(self.neighbours), self.sp_pub: 1})
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Leave the BESS at a safe setpoint: P = Q = 0, clipped into the limits of the current period."""

@@ -109,21 +109,13 @@ def message_class(msgtype: str) -> type:
     return getattr(importlib.import_module(f"{package}.{kind}"), name)
 
 
-def _wait_for_subscribers(pubs: dict[str, Any], timeout_s: float) -> list[str]:
-    """Wait until every publisher has a subscriber; return the topics still without one after the timeout."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        lonely = [t for t, p in pubs.items() if p.get_subscription_count() == 0]
-        if not lonely or time.monotonic() >= deadline:
-            return lonely
-        time.sleep(0.05)
-
-
 def play(recording: Recording, rate: float = 1.0, loop: bool = False, delay_s: float = 0.0,
          deserialize: bool = False, wait_subscribers_s: float = 0.0) -> int:
     """Publish the recording (forever with ``loop``); return the number of messages published."""
     import rclpy
     from rclpy.serialization import deserialize_message
+
+    from bess_dist_ctrl.ros_common import unmatched
 
     rclpy.init()
     node = rclpy.create_node("bag_replay")
@@ -136,7 +128,7 @@ def play(recording: Recording, rate: float = 1.0, loop: bool = False, delay_s: f
     count = 0
     try:
         if wait_subscribers_s > 0:
-            for topic in _wait_for_subscribers(pubs, wait_subscribers_s):
+            for topic, _, _ in unmatched(dict.fromkeys(pubs.values(), 1), wait_subscribers_s):
                 print(f"warning: no subscriber on {topic} after {wait_subscribers_s} s; playing anyway",
                       file=sys.stderr)
         time.sleep(max(delay_s, 0.0))

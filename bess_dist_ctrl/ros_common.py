@@ -19,6 +19,7 @@ try:  # rclpy >= 7.1 (Jazzy) ships the events executor; it wakes per event inste
     from rclpy.experimental import EventsExecutor as _FastExecutor
 except ImportError:  # pragma: no cover - older system rclpy
     _FastExecutor = SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.signals import SignalHandlerOptions
@@ -91,26 +92,36 @@ class DiagnosticsPublisher:
         return True
 
 
-def wait_for_subscribers(node: Node, needs: dict[Publisher, int]) -> str | None:
-    """Block until every publisher has at least its number of *matched* subscribers (DDS level, not
-    just present in the graph), at most ``match_timeout_s``; None, or what fell short.
-
-    The round topics are volatile, so a round message sent before a subscriber matched is lost to it.
-    A node calls this in ``on_activate``: the plant, the neighbours and the recorder have created
-    their subscriptions at configure, so only discovery can still be under way.
-    """
-    timeout_s = float(node.get_parameter("match_timeout_s").value)
+def unmatched(needs: dict[Publisher, int], timeout_s: float) -> list[tuple[str, int, int]]:
+    """Wait until every publisher has at least its number of *matched* subscribers (DDS level, not
+    just present in the graph), at most ``timeout_s``; return (topic, matched, needed) of those short."""
     end = time.monotonic() + timeout_s
     while True:
-        short = [(pub.topic_name, pub.get_subscription_count(), n) for pub, n in needs.items()
-                 if pub.get_subscription_count() < n]
-        if not short:
-            return None
-        if time.monotonic() > end:
-            topic, got, n = short[0]
-            return (f"{topic}: {got} matched subscribers after {timeout_s:g} s, expected {n} "
-                    f"(plant or neighbours, plus expected_recorders)")
+        short = [(pub.topic_name, got, n) for pub, n in needs.items() if (got := pub.get_subscription_count()) < n]
+        if not short or time.monotonic() > end:
+            return short
         time.sleep(0.01)
+
+
+def activate_when_matched(node: LifecycleNode, peers: dict[Publisher, int]) -> TransitionCallbackReturn:
+    """``on_activate`` of a node that takes part in rounds: succeed (and set ``node.active``) once every
+    publisher is matched by its ``peers`` (the plant, the neighbours) plus ``expected_recorders``
+    recorders, within ``match_timeout_s``; otherwise fail, naming the topic.
+
+    The round topics are volatile, so a round message sent before a subscriber matched is lost to it.
+    The peers and the recorder have created their subscriptions at configure, so only discovery can
+    still be under way.
+    """
+    rec = int(node.get_parameter("expected_recorders").value)
+    timeout_s = float(node.get_parameter("match_timeout_s").value)
+    short = unmatched({pub: n + rec for pub, n in peers.items()}, timeout_s)
+    if short:
+        topic, got, n = short[0]
+        node.get_logger().error(f"not activating: {topic}: {got} matched subscribers after {timeout_s:g} s, "
+                                f"expected {n} (plant or neighbours, plus expected_recorders)")
+        return TransitionCallbackReturn.FAILURE
+    node.active = True
+    return TransitionCallbackReturn.SUCCESS
 
 
 STOP_POLL_S = 0.1

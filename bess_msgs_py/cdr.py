@@ -97,8 +97,7 @@ def decode(raw: bytes | bytearray | memoryview) -> ArrayView:
     if plan is not None and raw.startswith(plan.prefix):
         return ArrayView(plan.dims, plan.data_offset,
                          np.frombuffer(raw, dtype="<f8", count=plan.n_data, offset=plan.data_pos))
-    view = _parse(raw)
-    return view
+    return _parse(raw)
 
 
 def _parse(raw: bytes) -> ArrayView:
