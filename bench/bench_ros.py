@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
 from ros_helpers import read_bag, ros_env, run_bringup
 
-from bess_dist_ctrl.runs import run_day, run_static
+from bess_dist_ctrl.control.inprocess import run_day, run_static
 from bess_msgs_py.messages import PeriodSummary
 from grid_sim_node.config import load_system
 

@@ -23,14 +23,15 @@ from functools import lru_cache
 
 import numpy as np
 
+from bess_msgs_py.errors import MalformedCdrError
+
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 _U32 = struct.Struct("<I")
 _U32X2 = struct.Struct("<II")
 _HEADER = len(CDR_LE_HEADER)
 
 
-class MalformedCdrError(ValueError):
-    """The bytes are not a little-endian CDR ``Float64MultiArray``."""
+__all__ = ["ArrayView", "Dims", "MalformedCdrError", "decode", "encode"]
 
 
 Dims = tuple[tuple[str, int, int], ...]  # (label, size, stride) of each MultiArrayDimension

@@ -1,9 +1,10 @@
 """Typed views of the labelled ``std_msgs/Float64MultiArray`` messages of :mod:`bess_msgs_py.layouts`.
 
-Each dataclass has ``to_msg()`` and ``from_msg(msg, ...)``. Decoding validates the message and raises
+Each dataclass has ``to_cdr()`` and ``from_msg(msg, ...)`` (``msg``: CDR bytes or any
+Float64MultiArray object). Decoding validates the message and raises
 :class:`MessageRejected` (topic + reason) on: wrong labels or block sizes, wrong data length, NaN
 (``+inf`` is allowed only in the convergence figures of a setpoint, meaning "no dual update yet"),
-unknown node or BESS numbers. :func:`check_fresh` rejects stale (period, iteration) keys. Nodes
+unknown node or BESS numbers. The round rules (fresh keys, holds) are :mod:`bess_msgs_py.protocol`'s. Nodes
 count rejections and report them in diagnostics; they never act on a rejected message.
 """
 
@@ -17,22 +18,8 @@ from typing import ClassVar
 import numpy as np
 
 from bess_msgs_py import cdr
+from bess_msgs_py.errors import MalformedCdrError, MessageRejected
 from bess_msgs_py.layouts import LAYOUTS, META_LABEL, META_SIZE, LabelledArray
-
-
-class MessageRejected(ValueError):  # noqa: N818 - the name the brief and callers use
-    """A message failed validation; it must be counted and ignored."""
-
-    def __init__(self, topic: str, reason: str) -> None:
-        super().__init__(f"{topic}: {reason}")
-        self.topic = topic
-        self.reason = reason
-
-
-def _ros_types() -> tuple[type, type]:
-    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
-
-    return Float64MultiArray, MultiArrayDimension
 
 
 @lru_cache(maxsize=256)
@@ -54,20 +41,9 @@ def _flatten(layout: str, period: int, iteration: int, stamp_s: float,
     return _dims(layout, tuple(len(b) for b in parts[1:])), np.concatenate(parts)
 
 
-def encode(layout: str, period: int, iteration: int, stamp_s: float, blocks: Sequence[Sequence[float] | float]):
-    """Build a labelled rclpy Float64MultiArray for ``layout`` from its blocks, in layout order."""
-    float_array, dimension = _ros_types()
-    dims, data = _flatten(layout, period, iteration, stamp_s, blocks)
-    msg = float_array()
-    msg.layout.dim = [dimension(label=label, size=size, stride=stride) for label, size, stride in dims]
-    msg.layout.data_offset = 0
-    msg.data = data.tolist()
-    return msg
-
-
 def encode_cdr(layout: str, period: int, iteration: int, stamp_s: float,
                blocks: Sequence[Sequence[float] | float]) -> bytes:
-    """The same labelled array as :func:`encode`, serialised (CDR bytes for ``Publisher.publish``)."""
+    """A labelled array for ``layout`` from its blocks, in layout order, as CDR bytes (``Publisher.publish``)."""
     dims, data = _flatten(layout, period, iteration, stamp_s, blocks)
     return cdr.encode(dims, data)
 
@@ -100,7 +76,7 @@ def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> Label
     if isinstance(msg, bytes | bytearray | memoryview):
         try:
             view = cdr.decode(msg)
-        except cdr.MalformedCdrError as err:
+        except MalformedCdrError as err:
             raise MessageRejected(topic, f"not a serialised Float64MultiArray: {err}") from err
         dims, data_offset, data = view.dims, view.data_offset, view.data
     else:
@@ -142,12 +118,6 @@ def _same_size(topic: str, n: int, **blocks: np.ndarray) -> None:
             raise MessageRejected(topic, f"block '{name}' has {len(b)} values, expected {n}")
 
 
-def check_fresh(topic: str, key: tuple[int, int], current: tuple[int, int]) -> None:
-    """Reject a message whose (period, iteration) is older than ``current``."""
-    if key < current:
-        raise MessageRejected(topic, f"stale: (period, iteration) {key} is older than {current}")
-
-
 class _Labelled:
     """Shared encoding of the typed labelled arrays: subclasses set ``LAYOUT`` and ``_blocks()``."""
 
@@ -159,9 +129,9 @@ class _Labelled:
     def _blocks(self) -> list:
         raise NotImplementedError
 
-    def to_msg(self):
-        """An rclpy ``std_msgs/Float64MultiArray``."""
-        return encode(self.LAYOUT, self.period, self.iteration, self.stamp_s, self._blocks())
+    def dims_and_data(self) -> tuple[cdr.Dims, np.ndarray]:
+        """The (label, size, stride) dimensions and the flat data, for adapters that build message objects."""
+        return _flatten(self.LAYOUT, self.period, self.iteration, self.stamp_s, self._blocks())
 
     def to_cdr(self) -> bytes:
         """The same message serialised (CDR bytes), for ``Publisher.publish`` without a message object."""
@@ -360,3 +330,18 @@ class PeriodSummary(_Labelled):
                                          "v_max_pu", "v_min_pu")}
         return cls(d.period, d.iteration, d.stamp_s, int(s.pop("iterations")), **s, bess_nodes=bess,
                    p_applied_pu=b["p_applied_pu"].copy(), q_applied_pu=b["q_applied_pu"].copy(), soc=b["soc"].copy())
+
+
+@dataclass(frozen=True)
+class BatteryReading:
+    """bess/node_<N>/battery_state (a ``sensor_msgs/BatteryState`` on the wire): one BESS after a period.
+
+    ``soc`` goes into ``percentage`` (0..1); the sign of ``p_applied_pu`` gives the power supply status
+    (injection positive: discharging).
+    """
+
+    period: int
+    stamp_s: float
+    bess_node: int
+    soc: float
+    p_applied_pu: float

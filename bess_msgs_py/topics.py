@@ -1,4 +1,6 @@
-"""Topic names (relative, so a namespace moves a whole feeder) and QoS profiles.
+"""Topic names, relative so a namespace moves a whole feeder (pure Python, no ROS).
+
+The QoS of each topic lives with the ROS adapters (:mod:`grid_sim_node.ros.common`).
 
 The clock is the absolute ``/clock`` every rclpy time source listens to; to run two feeders in one
 graph, remap it per feeder (``--ros-args -r /clock:=/feeder_a/clock``), which bringup does.
@@ -6,26 +8,27 @@ graph, remap it per feeder (``--ros-args -r /clock:=/feeder_a/clock``), which br
 
 from __future__ import annotations
 
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
 CLOCK = "/clock"
 DIAGNOSTICS = "diagnostics"
 BUS_VOLTAGE = "grid/bus_voltage"
 GRID_STATE = "grid/state"
 PERIOD_SUMMARY = "grid/period_summary"
+# the message type of every topic of one feeder that is not a labelled Float64MultiArray
+BATTERY_STATE_TYPE = "sensor_msgs/msg/BatteryState"
+ARRAY_TYPE = "std_msgs/msg/Float64MultiArray"
+DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 
-# Synchronous rounds: nothing may be lost (reliable; the depth covers many rounds of backlog for the
-# recorder). Volatile, not transient local: keeping a history for late joiners costs ~15 % of every
-# message's CPU, and the plant starts period 0 only when every round topic has all its subscribers.
-ROUND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
-# Recorder subscriptions: reliable and deep (it is never part of a round).
-RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
-DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.VOLATILE)
+
+def feeder_topics(bess_nodes: list[int] | tuple[int, ...]) -> dict[str, str]:
+    """Every relative topic of one feeder (the clock excepted) -> its message type."""
+    out = {BUS_VOLTAGE: ARRAY_TYPE, GRID_STATE: ARRAY_TYPE, PERIOD_SUMMARY: ARRAY_TYPE, DIAGNOSTICS: DIAGNOSTICS_TYPE}
+    for b in bess_nodes:
+        out[zone_measurement(b)] = ARRAY_TYPE
+        out[setpoint(b)] = ARRAY_TYPE
+        out[multipliers(b)] = ARRAY_TYPE
+        out[battery_state(b)] = BATTERY_STATE_TYPE
+    return out
 
 
 def zone_measurement(bess_node: int) -> str:

@@ -2,6 +2,6 @@
 
 import sys
 
-from grid_sim_node.node import main
+from grid_sim_node.ros.plant_node import main
 
 sys.exit(main())

@@ -66,3 +66,14 @@ def limit_setpoints(spec: BessSpec, energy_puh: np.ndarray, p_cmd: np.ndarray, q
 def advance_energy(energy_puh: np.ndarray, p_pu: np.ndarray, period_h: float) -> np.ndarray:
     """Eq. (15) with injection-positive P: ``E^{n+1} = E^n - dT * P``."""
     return energy_puh - period_h * p_pu
+
+
+def regulation_cost_pu(k_weight: float, energy_gap_puh: np.ndarray, period_h: float, r_bb: np.ndarray,
+                       p_pu: np.ndarray) -> float:
+    """BESS regulation cost EF of eq. (23), ``K w^T R_bb w`` with ``w = e + dT P``.
+
+    ``energy_gap_puh`` is ``e = E_ref - E`` at the start of the period; ``r_bb`` is R restricted to
+    the BESS nodes (:meth:`grid_sim_node.feeder.Feeder.r_block`); ``p_pu`` the applied active power.
+    """
+    w = np.asarray(energy_gap_puh) + period_h * np.asarray(p_pu)
+    return float(k_weight * w @ r_bb @ w)

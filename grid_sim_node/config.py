@@ -16,19 +16,16 @@ from typing import Any
 import numpy as np
 import yaml
 
+from bess_msgs_py.errors import ConfigError
+from bess_msgs_py.protocol import StopRule
+
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
 DEFAULT_SYSTEM_FILE = CONFIG_DIR / "system.yaml"
-MINUTES_PER_DAY = 1440
+MINUTES_PER_DAY = 1440  # rows of the profile file: one per minute
+SECONDS_PER_DAY = 86400.0
 BUS_TABLE_COLUMNS = ("node", "ieee_bus", "parent_node", "r_pu", "x_pu", "p_load_peak_mw", "q_load_peak_mvar")
 
 
-class ConfigError(ValueError):
-    """A configuration file is missing a field or holds a value that is not what is expected."""
-
-    def __init__(self, file: Path | str, field: str, expected: str) -> None:
-        super().__init__(f"{file}: field '{field}': {expected}")
-        self.file = str(file)
-        self.field = field
 
 
 @dataclass(frozen=True)
@@ -92,7 +89,18 @@ class ControlSettings:
 
     @property
     def period_h(self) -> float:
+        """The control period in hours."""
         return self.period_s / 3600.0
+
+    @property
+    def periods_per_day(self) -> int:
+        """Control periods in 24 hours (``period_s`` divides a day; checked at load)."""
+        return round(SECONDS_PER_DAY / self.period_s)
+
+    @property
+    def stop_rule(self) -> StopRule:
+        """When a period's iteration ends (the one copy of the rule, :class:`StopRule`)."""
+        return StopRule(self.stop_voltage_change_pu, self.stop_primal_residual_pu, self.max_iterations)
 
 
 @dataclass(frozen=True)
@@ -112,10 +120,19 @@ class SystemConfig:
     zones: dict[int, tuple[int, ...]]  # BESS node -> nodes of its zone (1-based)
     soc_weight_k: float
     control: ControlSettings
-    pv_fraction: np.ndarray  # (1440,)
-    load_fraction: np.ndarray  # (1440,)
+    pv_fraction: np.ndarray  # (periods_per_day,) PV output per control period, fraction of rating
+    load_fraction: np.ndarray  # (periods_per_day,) load per control period, fraction of peak
     static: StaticCase
     day_soc_initial: float
+
+    @property
+    def periods_per_day(self) -> int:
+        """Control periods of the 24-hour case."""
+        return self.control.periods_per_day
+
+    def case_periods(self, case: str) -> int:
+        """Control periods of a case: 1 for the static case, a day's worth for the day."""
+        return 1 if case == "static" else self.periods_per_day
 
 
 def _get(tree: Mapping[str, Any], path: str, file: Path) -> Any:
@@ -226,6 +243,31 @@ def _load_profiles(file: Path) -> tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
+def resample_profile(per_minute: np.ndarray, period_s: float) -> np.ndarray:
+    """A 1-minute profile (one value per minute of the day) at control periods of ``period_s``.
+
+    Periods of whole minutes take the mean of their minutes; a period that divides a minute holds
+    that minute's value (the profile has no finer information). ``period_s = 60`` returns the
+    profile unchanged.
+    """
+    if period_s >= 60.0:
+        per = round(period_s / 60.0)
+        return per_minute.reshape(-1, per).mean(axis=1)
+    per = round(60.0 / period_s)
+    return np.repeat(per_minute, per)
+
+
+def _check_period(period_s: float, file: Path) -> float:
+    """The control period must tile the day and the 1-minute profile (whole minutes, or a divisor of one)."""
+    minutes = period_s / 60.0
+    whole = period_s >= 60.0 and abs(minutes - round(minutes)) < 1e-9 and MINUTES_PER_DAY % round(minutes) == 0
+    divisor = period_s < 60.0 and abs(60.0 / period_s - round(60.0 / period_s)) < 1e-9
+    if not (whole or divisor):
+        raise ConfigError(file, "control.period_s", "expected a number of seconds that divides 60 or a whole number "
+                          f"of minutes that divides 1440, got {period_s:g}")
+    return period_s
+
+
 def _check_zones(raw: Any, file: Path, parent: np.ndarray, bess_nodes: tuple[int, ...]) -> dict[int, tuple[int, ...]]:
     n = len(parent)
     if not isinstance(raw, Mapping):
@@ -299,7 +341,7 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
     pv_fraction, load_fraction = _load_profiles(file.parent / str(_get(tree, "profiles.file", file)))
     c = "control."
     control = ControlSettings(
-        period_s=_number(tree, c + "period_s", file, positive=True),
+        period_s=_check_period(_number(tree, c + "period_s", file, positive=True), file),
         stop_voltage_change_pu=_number(tree, c + "stop_voltage_change_pu", file, positive=True),
         stop_primal_residual_pu=_number(tree, c + "stop_primal_residual_pu", file, positive=True),
         max_iterations=int(_number(tree, c + "max_iterations", file, low=1, high=100000)),
@@ -330,8 +372,8 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
         zones=_check_zones(_get(tree, "zones", file), file, buses.parent, bess_nodes),
         soc_weight_k=_number(tree, "cost.soc_weight_k", file, low=0.0),
         control=control,
-        pv_fraction=pv_fraction,
-        load_fraction=load_fraction,
+        pv_fraction=resample_profile(pv_fraction, control.period_s),
+        load_fraction=resample_profile(load_fraction, control.period_s),
         static=static,
         day_soc_initial=_number(tree, "cases.day.soc_initial", file, low=soc_min, high=soc_max),
     )

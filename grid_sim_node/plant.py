@@ -6,12 +6,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grid_sim_node.battery import LimitedSetpoints, advance_energy, limit_setpoints
+from bess_msgs_py.errors import ConfigError
+from grid_sim_node.battery import LimitedSetpoints, advance_energy, limit_setpoints, regulation_cost_pu
+from grid_sim_node.choices import PLANT_MODELS
 from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
+from grid_sim_node.numbering import reduced_index
 from grid_sim_node.powerflow import SOLVERS, PowerFlowResult
-
-PLANT_MODELS = tuple(SOLVERS)
 
 
 @dataclass(frozen=True)
@@ -31,12 +32,13 @@ class Plant:
 
     def __init__(self, cfg: SystemConfig, feeder: Feeder, model: str = "lindistflow", soc_initial: float = 0.5) -> None:
         if model not in SOLVERS:
-            raise ValueError(f"plant model '{model}' unknown; expected one of {PLANT_MODELS}")
+            raise ConfigError("plant", "plant_model", f"expected one of {PLANT_MODELS}, got {model!r}")
         self.cfg = cfg
         self.feeder = feeder
         self.model = model
         self._solve = SOLVERS[model]
-        self.bess_index = np.asarray(cfg.bess.nodes) - 2
+        self.bess_index = reduced_index(cfg.bess.nodes)
+        self.r_bb = feeder.r_block(self.bess_index)
         self.energy_puh = soc_initial * cfg.bess.energy_capacity_puh
         self.p_base = np.zeros(feeder.m)
         self.q_base = np.zeros(feeder.m)
@@ -58,6 +60,12 @@ class Plant:
         np.add.at(p, self.bess_index, applied.p_pu)
         np.add.at(q, self.bess_index, applied.q_pu)
         return PlantMeasurement(self._solve(self.feeder, p, q, self.cfg.source_voltage_pu), applied)
+
+    def regulation_cost_pu(self, p_applied_pu: np.ndarray) -> float:
+        """Eq. (23) for the current period (BESS energies at its start) and the applied active power."""
+        spec = self.cfg.bess
+        gap = spec.soc_reference * spec.energy_capacity_puh - self.energy_puh
+        return regulation_cost_pu(self.cfg.soc_weight_k, gap, self.cfg.control.period_h, self.r_bb, p_applied_pu)
 
     def advance(self, applied: LimitedSetpoints) -> None:
         """End the period: integrate the BESS energy with the applied active power (eq. 15)."""

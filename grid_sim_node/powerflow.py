@@ -12,11 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bess_msgs_py.errors import PowerFlowError
 from grid_sim_node.feeder import Feeder
 
-
-class PowerFlowError(RuntimeError):
-    """The nonlinear sweep did not converge (e.g. a load beyond the feeder's transfer limit)."""
+__all__ = ["SOLVERS", "PowerFlowError", "PowerFlowResult", "distflow", "lindistflow"]
 
 
 @dataclass(frozen=True)

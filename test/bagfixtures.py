@@ -2,7 +2,7 @@
 
 The bags follow ``bess_msgs_py.layouts``: labelled ``std_msgs/Float64MultiArray`` messages whose
 ``data`` starts with ``[period, iteration, stamp_s]``. Tests use them so the analysis tools can be
-checked against the in-process study (``bess_dist_ctrl.runs``) without running the ROS graph.
+checked against the in-process study (``bess_dist_ctrl.control.inprocess``) without running the ROS graph.
 """
 
 from __future__ import annotations
@@ -16,12 +16,13 @@ from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, Qo
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from bess_dist_ctrl import runs
-from bess_dist_ctrl.problem import period_problem, regulation_cost
+from bess_dist_ctrl.control import inprocess as runs
+from bess_dist_ctrl.control.problem import period_problem, regulation_cost
 from bess_msgs_py.layouts import META_LABEL, META_SIZE
+from grid_sim_node.choices import ZONE_MODES
 from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
-from grid_sim_node.scenario import minute_injections, static_injections
+from grid_sim_node.scenario import period_injections, static_injections
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 F64 = "std_msgs/msg/Float64MultiArray"
@@ -187,6 +188,8 @@ def write_static_bag(path: Path, cfg: SystemConfig, mode: str, opts: FixtureOpti
     p_base, q_base = static_injections(cfg)
     energy = runner.plant.energy_puh.copy()
     outcome = runner.run_period(p_base, q_base, record=True)
+    if mode in ZONE_MODES:  # the plant's first measurement is iteration 0's, without BESS action
+        seen = seen[1:]
     bag = _BagWriter(path, opts)
     _write_period(bag, cfg, cfg.static.minute, T0_NS, outcome, seen, p_base, q_base, energy,
                   runner.plant.soc.copy(), per_iteration=True)
@@ -203,7 +206,7 @@ def write_day_bag(path: Path, cfg: SystemConfig, mode: str, periods: int, opts: 
     t_ns = T0_NS
     for t in range(periods):
         seen.clear()
-        p_base, q_base = minute_injections(cfg, t)
+        p_base, q_base = period_injections(cfg, t)
         energy = runner.plant.energy_puh.copy()
         outcome = runner.run_period(p_base, q_base)
         t_ns = _write_period(bag, cfg, t, t_ns, outcome, seen, p_base, q_base, energy, runner.plant.soc.copy(),

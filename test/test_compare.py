@@ -14,9 +14,9 @@ import pytest
 from bagfixtures import FixtureOptions, write_day_bag, write_static_bag
 from rosbags.rosbag2 import StoragePlugin
 
-from bess_dist_ctrl import runs
-from bess_dist_ctrl.bag_reader import BagError, read_run
-from bess_dist_ctrl.compare import compare
+from bess_dist_ctrl.analysis.bags import BagError, read_run
+from bess_dist_ctrl.analysis.compare import compare
+from bess_dist_ctrl.control import inprocess as runs
 
 ROOT = Path(__file__).resolve().parents[1]
 DAY_PERIODS = 20

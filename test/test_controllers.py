@@ -7,13 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from bess_dist_ctrl.central_qp import CentralizedSolver, kkt_residuals
-from bess_dist_ctrl.distributed import DistributedController, neighbour_packets, zone_period_data
-from bess_dist_ctrl.dual_ascent import StepRule, ZoneAgent
-from bess_dist_ctrl.problem import period_problem
-from bess_dist_ctrl.runs import run_day, run_static
-from bess_dist_ctrl.zones import build_zone_models
-from grid_sim_node.scenario import minute_injections, static_injections
+from bess_dist_ctrl.control.central_qp import CentralizedSolver, kkt_residuals
+from bess_dist_ctrl.control.dual_ascent import StepRule, ZoneAgent
+from bess_dist_ctrl.control.inprocess import ModeRunner, neighbour_packets, run_day, run_static
+from bess_dist_ctrl.control.problem import period_problem
+from bess_dist_ctrl.control.rounds import zone_period_data
+from grid_sim_node.scenario import period_injections, static_injections
+from grid_sim_node.zones import build_zone_models
 
 
 def _solver(cfg, feeder):
@@ -22,7 +22,7 @@ def _solver(cfg, feeder):
 
 @pytest.mark.parametrize("minute", [None, 300, 690, 780, 1140])
 def test_centralised_solution_satisfies_kkt(cfg, feeder, minute):
-    p, q = static_injections(cfg) if minute is None else minute_injections(cfg, minute)
+    p, q = static_injections(cfg) if minute is None else period_injections(cfg, minute)
     energy = np.linspace(0.15, 0.95, len(cfg.bess.nodes)) * cfg.bess.energy_capacity_puh
     problem = period_problem(cfg, p, q, energy)
     solver = _solver(cfg, feeder)
@@ -150,30 +150,23 @@ def test_24_hour_bars(cfg):
     assert central.seconds + dist.seconds + none.seconds < 60
 
 
-def test_distributed_controller_is_driven_through_the_plant(cfg, feeder):
-    """Setpoints leave the agents inside their limits whatever the multipliers are."""
-    problem = period_problem(cfg, *minute_injections(cfg, 720), 0.99 * cfg.bess.energy_capacity_puh)
-    dc = DistributedController(build_zone_models(cfg, feeder), StepRule())
-    seen = []
-
-    def measure(p, q):
-        seen.append((p.copy(), q.copy()))
-        from grid_sim_node.plant import Plant
-        plant = Plant(cfg, feeder, soc_initial=0.99)
-        plant.set_operating_point(problem.p_base, problem.q_base)
-        return plant.measure(p, q)
-
-    dc.solve_period(problem, measure, 20, 1e-5, 1e-3)
-    for p, q in seen:
+def test_setpoints_that_leave_the_zone_rounds_are_within_the_limits(cfg, feeder):
+    """Near-full batteries at noon: every setpoint the zone machines send (each iteration) is within the limits."""
+    runner = ModeRunner(cfg, feeder, "distributed", "lindistflow", 0.99)
+    energy = runner.plant.energy_puh.copy()
+    out = runner.run_period(*period_injections(cfg, 720), record=True)
+    assert out.history
+    for rec in out.history:
+        p, q = rec.p_setpoint_pu, rec.q_setpoint_pu
         assert np.all(np.abs(p) <= cfg.bess.p_max_pu + 1e-12)
         assert np.all(np.abs(q) <= cfg.bess.q_max_pu + 1e-12)
         # near-full batteries may not charge beyond SoC max in one period
-        assert np.all(problem.energy_puh - problem.period_h * p <= problem.energy_max + 1e-12)
+        assert np.all(energy - cfg.control.period_h * p <= cfg.bess.soc_max * cfg.bess.energy_capacity_puh + 1e-12)
+    assert np.any(np.abs(out.p_pu) > 1e-6)  # the batteries do act (the limits are not met by doing nothing)
 
 
 def test_momentum_carried_across_minutes_saves_iterations_and_keeps_the_optimum(cfg):
     """Evening (PV gone, load ramping): the drift of the optimum is carried by the momentum into each new minute."""
-    from bess_dist_ctrl.runs import ModeRunner
     from grid_sim_node.feeder import Feeder
 
     results = {}
@@ -183,8 +176,8 @@ def test_momentum_carried_across_minutes_saves_iterations_and_keeps_the_optimum(
         central = ModeRunner(c, Feeder(c.buses), "centralized", "lindistflow", 0.5)
         its, gaps = [], []
         for t in range(1050, 1140):  # evening; the first 30 minutes only leave the cold start behind
-            out = runner.run_period(*minute_injections(c, t))
-            ref = central.run_period(*minute_injections(c, t))
+            out = runner.run_period(*period_injections(c, t))
+            ref = central.run_period(*period_injections(c, t))
             if t < 1080:
                 continue
             its.append(out.iterations)

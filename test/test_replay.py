@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from bagfixtures import write_static_bag
 
-from bess_dist_ctrl.replay import load_recording, message_class, to_rclpy_qos
+from bess_dist_ctrl.ros.replay import load_recording, message_class, to_rclpy_qos
 
 rclpy = pytest.importorskip("rclpy")
 

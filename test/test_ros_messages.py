@@ -14,8 +14,9 @@ from bess_msgs_py.messages import (
     PeriodSummary,
     Setpoint,
     ZoneMeasurement,
-    check_fresh,
 )
+from bess_msgs_py.protocol import check_fresh
+from grid_sim_node.ros.common import to_ros_message
 
 NODES = set(range(1, 38))
 
@@ -25,28 +26,28 @@ def zone_msg(**over):
                 bus_voltage_pu=np.array([1.0, 1.01, 1.02]),
                 p_base_pu=np.array([-0.1, 0.0, 0.2]), q_base_pu=np.array([-0.05, 0.0, 0.0]), energy_puh=0.75)
     base.update(over)
-    return ZoneMeasurement(**base).to_msg()
+    return to_ros_message(ZoneMeasurement(**base))
 
 
 def test_round_trips_are_exact():
     sp = Setpoint(1, 4, 60.004, -0.2, 0.1421270212345678, math.inf, math.inf)
-    back = Setpoint.from_msg(sp.to_msg(), "bess/node_9/setpoint")
+    back = Setpoint.from_msg(to_ros_message(sp), "bess/node_9/setpoint")
     assert back == sp
     z = ZoneMeasurement.from_msg(zone_msg(), "grid/zone_9/measurement", NODES)
     assert z.zone_nodes == [4, 5, 9] and z.energy_puh == 0.75 and z.bus_voltage_pu[2] == 1.02
     m = Multipliers(0, 1, 0.0, [8, 9], np.array([0.1, -0.2]), np.array([0.0, 3.0]))
-    mb = Multipliers.from_msg(m.to_msg(), "bess/node_9/multipliers", NODES)
+    mb = Multipliers.from_msg(to_ros_message(m), "bess/node_9/multipliers", NODES)
     nodes, values = mb.packet()
     assert nodes == [8, 9] and values.shape == (2, 2) and values[1, 1] == 3.0
     ps = PeriodSummary(0, 0, 0.1, 117, 0.01, 0.011, 0.002, 1.05, 1.0, [9, 10], np.array([-0.2, -0.2]),
                        np.array([0.1, 0.2]), np.array([0.5, 0.5]))
-    assert PeriodSummary.from_msg(ps.to_msg(), "grid/period_summary", {9, 10}).iterations == 117
+    assert PeriodSummary.from_msg(to_ros_message(ps), "grid/period_summary", {9, 10}).iterations == 117
     gs = GridState(0, 0, 0.0, [2, 3], np.array([0.1, 0.2]), np.array([0.0, 0.1]), [9], np.array([0.7]))
-    assert GridState.from_msg(gs.to_msg(), "grid/state", NODES, {9}).bess_nodes == [9]
+    assert GridState.from_msg(to_ros_message(gs), "grid/state", NODES, {9}).bess_nodes == [9]
 
 
 def test_nan_is_rejected_with_topic_and_reason():
-    msg = Setpoint(0, 1, 0.0, float("nan"), 0.0, 0.0, 0.0).to_msg()
+    msg = to_ros_message(Setpoint(0, 1, 0.0, float("nan"), 0.0, 0.0, 0.0))
     with pytest.raises(MessageRejected) as err:
         Setpoint.from_msg(msg, "bess/node_9/setpoint")
     assert err.value.topic == "bess/node_9/setpoint" and "NaN" in err.value.reason
@@ -54,8 +55,8 @@ def test_nan_is_rejected_with_topic_and_reason():
 
 def test_infinite_setpoint_is_rejected_but_infinite_figures_are_not():
     with pytest.raises(MessageRejected, match="not finite"):
-        Setpoint.from_msg(Setpoint(0, 1, 0.0, math.inf, 0.0, 0.0, 0.0).to_msg(), "t")
-    Setpoint.from_msg(Setpoint(0, 1, 0.0, 0.0, 0.0, math.inf, math.inf).to_msg(), "t")
+        Setpoint.from_msg(to_ros_message(Setpoint(0, 1, 0.0, math.inf, 0.0, 0.0, 0.0)), "t")
+    Setpoint.from_msg(to_ros_message(Setpoint(0, 1, 0.0, 0.0, 0.0, math.inf, math.inf)), "t")
 
 
 def test_wrong_length_is_rejected():
@@ -73,11 +74,11 @@ def test_unknown_node_and_bess_are_rejected():
         ZoneMeasurement.from_msg(zone_msg(zone_nodes=[4, 5, 99]), "grid/zone_9/measurement", NODES)
     gs = GridState(0, 0, 0.0, [2], np.array([0.1]), np.array([0.0]), [11], np.array([0.7]))
     with pytest.raises(MessageRejected, match="unknown BESS node"):
-        GridState.from_msg(gs.to_msg(), "grid/state", NODES, {9, 10})
+        GridState.from_msg(to_ros_message(gs), "grid/state", NODES, {9, 10})
 
 
 def test_wrong_layout_is_rejected():
-    msg = Setpoint(0, 1, 0.0, 0.0, 0.0, 0.0, 0.0).to_msg()
+    msg = to_ros_message(Setpoint(0, 1, 0.0, 0.0, 0.0, 0.0, 0.0))
     with pytest.raises(MessageRejected, match="layout"):
         ZoneMeasurement.from_msg(msg, "grid/zone_9/measurement", NODES)
 
@@ -114,12 +115,12 @@ def test_cdr_bytes_are_the_float64_multi_array_that_rclpy_and_rosbags_read():
     store = get_typestore(Stores.ROS2_JAZZY)
     for m in _all_messages():
         raw = m.to_cdr()
-        assert deserialize_message(raw, Float64MultiArray) == m.to_msg()
+        assert deserialize_message(raw, Float64MultiArray) == to_ros_message(m)
         seen = store.deserialize_cdr(raw, "std_msgs/msg/Float64MultiArray")
-        assert [d.label for d in seen.layout.dim] == [d.label for d in m.to_msg().layout.dim]
+        assert [d.label for d in seen.layout.dim] == [d.label for d in to_ros_message(m).layout.dim]
         assert _same(type(m).from_msg(seen, "t"), m)
         # rclpy's own serialisation (its padding bytes are not zeroed) decodes to the same message
-        assert _same(type(m).from_msg(serialize_message(m.to_msg()), "t"), m)
+        assert _same(type(m).from_msg(serialize_message(to_ros_message(m)), "t"), m)
         assert _same(type(m).from_msg(raw, "t"), m)
 
 
@@ -157,6 +158,9 @@ class _StubNode:
     def create_publisher(self, *args):
         return type("Pub", (), {"publish": lambda _, msg: self.sent.append(msg)})()
 
+    def destroy_publisher(self, pub):
+        pass
+
     def get_clock(self):
         return self._clock
 
@@ -168,10 +172,10 @@ class _StubNode:
 
 
 def test_ok_diagnostics_are_throttled_but_warnings_and_forced_reports_go_out_at_once():
-    from bess_dist_ctrl.ros_common import OK, WARN, DiagnosticsPublisher
+    from grid_sim_node.ros.common import OK, WARN, DiagnosticsPublisher, Entities
 
     node = _StubNode(period_s=3600.0)
-    diag = DiagnosticsPublisher(node)
+    diag = DiagnosticsPublisher(node, Entities(node))
     assert diag.publish(OK, "period done", {"period": 0})
     assert not diag.publish(OK, "period done", {"period": 1})
     assert not diag.publish(OK, "period done", {"period": 2})
@@ -180,5 +184,6 @@ def test_ok_diagnostics_are_throttled_but_warnings_and_forced_reports_go_out_at_
     assert [m.status[0].message for m in node.sent] == ["period done", "missing neighbour multipliers", "period done"]
     skipped = [{kv.key: kv.value for kv in m.status[0].values}["ok_reports_skipped"] for m in node.sent]
     assert skipped == ["0", "2", "0"]
-    every = DiagnosticsPublisher(_StubNode(period_s=0.0))
+    stub = _StubNode(period_s=0.0)
+    every = DiagnosticsPublisher(stub, Entities(stub))
     assert all(every.publish(OK, "period done", {"period": t}) for t in range(5))

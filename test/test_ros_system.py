@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from ros_helpers import ROOT, Probe, read_bag, ros_env, run_bringup, start_bringup, wait_active
 
-from bess_dist_ctrl.runs import run_day, run_static
+from bess_dist_ctrl.control.inprocess import run_day, run_static
 from bess_msgs_py.messages import PeriodSummary, Setpoint
 from grid_sim_node.battery import active_power_bounds
 from grid_sim_node.config import load_system
@@ -110,10 +110,11 @@ def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(
     from lifecycle_msgs.msg import Transition
     from std_msgs.msg import Float64MultiArray
 
-    from bess_dist_ctrl.bringup import node_command
-    from bess_dist_ctrl.zones import build_zone_models
+    from bess_dist_ctrl.ros.bringup import node_command
     from bess_msgs_py import topics
     from grid_sim_node.feeder import Feeder
+    from grid_sim_node.ros.common import ROUND_QOS
+    from grid_sim_node.zones import build_zone_models
 
     env = ros_env()
     # no plant, neighbours or recorder: the probe stands in for them (expected_recorders 0)
@@ -126,7 +127,7 @@ def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(
     probe = Probe(env)
     held: list[Setpoint] = []
     probe.node.create_subscription(Float64MultiArray, "/" + topics.setpoint(9),
-                                   lambda m: held.append(Setpoint.from_msg(m, "t")), topics.ROUND_QOS)
+                                   lambda m: held.append(Setpoint.from_msg(m, "t")), ROUND_QOS)
     try:
         assert probe.change_state("/bess_ctrl_9", Transition.TRANSITION_CONFIGURE)
         assert not probe.change_state("/bess_ctrl_bad", Transition.TRANSITION_CONFIGURE)
@@ -146,7 +147,7 @@ def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(
         assert not probe.change_state("/bess_ctrl_9", Transition.TRANSITION_ACTIVATE)
         for _ in model.neighbour_zones:  # the probe plays the neighbours
             probe.node.create_subscription(Float64MultiArray, "/" + topics.multipliers(9), lambda m: None,
-                                           topics.ROUND_QOS)
+                                           ROUND_QOS)
         assert probe.change_state("/bess_ctrl_9", Transition.TRANSITION_ACTIVATE)
         assert probe.change_state("/bess_ctrl_9", Transition.TRANSITION_DEACTIVATE)
         end = time.monotonic() + 10

@@ -13,7 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from bess_dist_ctrl.study import day_study, static_study
+from bess_dist_ctrl.studies.study import day_study, static_study
 from grid_sim_node.config import load_system
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,4 +1,7 @@
-"""Read a recorded run (a rosbag2 bag, sqlite3 or mcap) into typed per-run series.
+"""Bag I/O in one module: open a bag for recording, read a run into typed series, load one for replay.
+
+Bags are rosbag2 directories (MCAP as Jazzy's ``ros2 bag`` writes them by default, sqlite3 read too),
+written and read with ``rosbags`` so that no ROS install is needed.
 
 Labelled ``std_msgs/Float64MultiArray`` messages are parsed by their ``layout.dim`` labels
 (``meta:period,iteration,stamp_s`` then ``<field>:<unit>`` blocks, in any order), so this module
@@ -10,34 +13,43 @@ does not depend on the ROS node code. Topics are matched by suffix, so namespace
 from __future__ import annotations
 
 import re
+import struct
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from rosbags.highlevel import AnyReader
-from rosbags.typesys import Stores, get_typestore
+from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.interfaces import Qos
+from rosbags.rosbag2 import ReaderError, StoragePlugin, Writer
+from rosbags.serde import SerdeError
+from rosbags.typesys import Stores, TypesysError, get_typestore
 
+from bess_msgs_py import topics
+from bess_msgs_py.errors import BagError
 from bess_msgs_py.layouts import META_LABEL, META_SIZE, LabelledArray
 
-SUMMARY = "grid/period_summary"
-BUS_VOLTAGE = "grid/bus_voltage"
-STATE = "grid/state"
-F64 = "std_msgs/msg/Float64MultiArray"
-BATTERY = "sensor_msgs/msg/BatteryState"
+SUMMARY = topics.PERIOD_SUMMARY
+BUS_VOLTAGE = topics.BUS_VOLTAGE
+STATE = topics.GRID_STATE
+F64 = topics.ARRAY_TYPE
+BATTERY = topics.BATTERY_STATE_TYPE
+BAG_VERSION = 9  # rosbag2 metadata version of Jazzy
 _BESS_TOPIC = re.compile(r"(?:^|/)bess/node_(\d+)/")
-
-
-class BagError(RuntimeError):
-    """A bag cannot be read (missing, truncated or corrupt)."""
-
-    @classmethod
-    def unreadable(cls, path: Path, err: Exception) -> BagError:
-        """The one-line error for a storage failure (rosbags raises many types for truncated/corrupt bags)."""
-        detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        return cls(f"{path}: cannot read bag ({type(err).__name__}: {detail})")
-
+# what rosbags and the storage libraries raise on a missing, truncated or corrupt bag
+STORAGE_ERRORS = (AnyReaderError, ReaderError, SerdeError, TypesysError, OSError, EOFError, struct.error,
+                  ValueError, KeyError, IndexError)
 
 Labelled = LabelledArray
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+def open_writer(path: Path | str) -> Writer:
+    """An open MCAP bag writer at the directory ``path`` (which must not exist yet)."""
+    writer = Writer(Path(path), version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    return writer
 
 
 def parse_labelled(msg: object) -> Labelled:
@@ -160,7 +172,7 @@ def read_run(path: Path | str) -> RunData:
     name = (path.stem if path.is_file() else path.name) or str(path)
     if not path.exists():
         raise BagError(f"{path}: no such bag")
-    typestore = get_typestore(Stores.ROS2_JAZZY)
+    typestore = TYPESTORE
     summary: list[Labelled] = []
     voltages: list[Labelled] = []
     states: list[Labelled] = []
@@ -185,9 +197,7 @@ def read_run(path: Path | str) -> RunData:
                     voltages.append(rec)
                 else:
                     states.append(rec)
-    except BagError:
-        raise
-    except Exception as err:  # rosbags raises many types for truncated/corrupt storage
+    except STORAGE_ERRORS as err:
         raise BagError.unreadable(path, err) from None
     run = RunData(name, path, topics)
     try:
@@ -204,3 +214,47 @@ def read_run(path: Path | str) -> RunData:
         if not present:
             run.missing.append(suffix)
     return run
+
+
+@dataclass(frozen=True)
+class Recorded:
+    """One recorded message: topic, type, recorded time (ns) and CDR bytes."""
+
+    topic: str
+    msgtype: str
+    t_ns: int
+    raw: bytes
+
+
+@dataclass(frozen=True)
+class Recording:
+    """The messages to replay, in recorded order, and each topic's type and QoS."""
+
+    messages: list[Recorded]
+    types: dict[str, str]
+    qos: dict[str, Qos | None]
+
+
+def load_recording(path: Path | str, topics: Sequence[str] = ()) -> Recording:
+    """Read a bag's messages (optionally only ``topics``, matched by suffix); BagError if unreadable."""
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f"{path}: no such bag")
+    try:
+        with AnyReader([path], default_typestore=TYPESTORE) as reader:
+            conns = [c for c in reader.connections
+                     if not topics or any(topic_matches(c.topic, t.lstrip("/")) for t in topics)]
+            types = {c.topic: c.msgtype for c in conns}
+            qos = {c.topic: _first_qos(c) for c in conns}
+            messages = [Recorded(c.topic, c.msgtype, t, bytes(raw)) for c, t, raw in reader.messages(connections=conns)]
+    except STORAGE_ERRORS as err:
+        raise BagError.unreadable(path, err) from None
+    if not messages:
+        raise BagError(f"{path}: no messages on the selected topics {list(topics) or '(all)'}")
+    messages.sort(key=lambda m: m.t_ns)
+    return Recording(messages, types, qos)
+
+
+def _first_qos(conn: Any) -> Qos | None:
+    profiles = getattr(getattr(conn, "ext", None), "offered_qos_profiles", None) or []
+    return profiles[0] if profiles and isinstance(profiles[0], Qos) else None

@@ -15,6 +15,7 @@ import numpy as np
 
 from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
+from grid_sim_node.numbering import ROOT_NODE, node_number, node_numbers, reduced_index
 
 
 @dataclass(frozen=True)
@@ -40,21 +41,30 @@ class ZoneModel:
     @property
     def node_numbers(self) -> list[int]:
         """1-based node numbers of the zone's nodes (the root excluded)."""
-        return [int(k) + 2 for k in self.nodes]
+        return node_numbers(self.nodes)
 
     @property
     def boundary_node_numbers(self) -> list[int]:
-        return [int(self.nodes[i]) + 2 for i in self.boundary_local]
+        """Node numbers of the zone's nodes that are adjacent to another zone (its packet's nodes)."""
+        return node_numbers(self.nodes[self.boundary_local])
+
+    def remote_node_numbers_of(self, zone_id: int) -> set[int]:
+        """Node numbers a packet of adjacent zone ``zone_id`` must carry: its nodes adjacent to this zone."""
+        return {node_number(v) for v, z in zip(self.remote_nodes, self.remote_zone, strict=True) if z == zone_id}
 
 
 def zone_of_node(cfg: SystemConfig) -> np.ndarray:
     """Zone id of every reduced node index (root excluded)."""
     owner = np.full(cfg.buses.n_nodes - 1, -1)
     for zone_id, bess_node in enumerate(cfg.bess.nodes):
-        for node in cfg.zones[bess_node]:
-            if node > 1:
-                owner[node - 2] = zone_id
+        nodes = [v for v in cfg.zones[bess_node] if v != ROOT_NODE]
+        owner[reduced_index(nodes)] = zone_id
     return owner
+
+
+def zone_node_numbers(cfg: SystemConfig) -> dict[int, list[int]]:
+    """BESS node -> the node numbers of its zone, the root excluded (what its measurement carries)."""
+    return {b: [v for v in cfg.zones[b] if v != ROOT_NODE] for b in cfg.bess.nodes}
 
 
 def build_zone_models(cfg: SystemConfig, feeder: Feeder) -> list[ZoneModel]:
@@ -80,7 +90,7 @@ def cut_zones(feeder: Feeder, owner: np.ndarray, bess_nodes: tuple[int, ...] | l
             zone_id=zone_id,
             bess_node=bess_node,
             nodes=nodes,
-            bess_local=int(np.flatnonzero(nodes == bess_node - 2)[0]),
+            bess_local=int(np.flatnonzero(nodes == reduced_index(bess_node))[0]),
             boundary_local=np.asarray(boundary, dtype=np.int64),
             remote_nodes=remote_arr,
             remote_zone=owner[remote_arr] if len(remote_arr) else np.zeros(0, dtype=np.int64),

@@ -24,7 +24,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from bess_dist_ctrl.problem import PeriodProblem
+from bess_dist_ctrl.control.problem import PeriodProblem
 from grid_sim_node.feeder import Feeder
 
 ELASTIC_PENALTY = 1.0e3  # cost per p.u. of voltage-limit violation when the hard problem is infeasible

@@ -9,7 +9,7 @@ import subprocess
 from collections.abc import Sequence
 from pathlib import Path
 
-from bess_dist_ctrl.figures import Figure
+from bess_dist_ctrl.analysis.figures import Figure
 
 
 def git_revision(repo: Path | None = None) -> str:

@@ -1,7 +1,7 @@
 """The paper's figures as PNG files, drawn from recorded runs (and the static feeder/profile data).
 
 Each ``fig_*`` function takes the runs and the system configuration, writes one titled PNG with
-units on its axes, and returns its path; it raises :class:`SkippedFigureError` naming what was missing when
+units on its axes, and returns its path; it raises :class:`FigureSkipped` naming what was missing when
 the runs do not carry the data the figure needs.
 """
 
@@ -17,12 +17,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from bess_dist_ctrl.bag_reader import BUS_VOLTAGE, SUMMARY, RunData
+from bess_dist_ctrl.analysis.bags import BUS_VOLTAGE, SUMMARY, RunData
+from bess_msgs_py.errors import FigureSkipped
 from grid_sim_node.config import SystemConfig
-
-
-class SkippedFigureError(Exception):
-    """A figure could not be drawn; the message names the missing topic or run."""
 
 
 @dataclass(frozen=True)
@@ -46,7 +43,7 @@ def _save(fig: plt.Figure, out: Path, key: str, title: str) -> Figure:
 def _day_runs(runs: Sequence[RunData], what: str) -> list[RunData]:
     days = [r for r in runs if r.summary is not None and not r.is_static]
     if not days:
-        raise SkippedFigureError(f"{what}: no 24-hour run with topic {SUMMARY}")
+        raise FigureSkipped(f"{what}: no 24-hour run with topic {SUMMARY}")
     return days
 
 
@@ -129,7 +126,7 @@ def fig6_load(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> Figure:
 def _static_distributed(runs: Sequence[RunData], what: str) -> RunData:
     cands = [r for r in runs if r.is_static and r.iterations is not None and r.iterations.iteration.size > 1]
     if not cands:
-        raise SkippedFigureError(f"{what}: no static run with per-iteration topic {BUS_VOLTAGE}")
+        raise FigureSkipped(f"{what}: no static run with per-iteration topic {BUS_VOLTAGE}")
     return next((r for r in cands if r.mode == "distributed"), cands[0])
 
 
@@ -156,7 +153,7 @@ def fig4_loss_convergence(runs: Sequence[RunData], cfg: SystemConfig, out: Path)
     it = run.iterations
     assert it is not None
     if it.loss_eq13_pu is None:
-        raise SkippedFigureError(f"Fig 4: run {run.name}: topic {BUS_VOLTAGE} carries no per-iteration "
+        raise FigureSkipped(f"Fig 4: run {run.name}: topic {BUS_VOLTAGE} carries no per-iteration "
                                  "loss_eq13_pu block")
     fig, ax = plt.subplots(figsize=(8, 4))
     kw = cfg.base_mva * 1000.0
@@ -174,7 +171,7 @@ def fig5_node_voltages(runs: Sequence[RunData], cfg: SystemConfig, out: Path) ->
     """Fig 5: every node's voltage at the last iteration of the static case, per run."""
     static = [r for r in runs if r.is_static and r.iterations is not None]
     if not static:
-        raise SkippedFigureError(f"Fig 5: no static run with topic {BUS_VOLTAGE}")
+        raise FigureSkipped(f"Fig 5: no static run with topic {BUS_VOLTAGE}")
     fig, ax = plt.subplots(figsize=(9, 4))
     for r in static:
         assert r.iterations is not None
@@ -225,7 +222,7 @@ def _central_and_distributed(runs: Sequence[RunData], what: str) -> tuple[RunDat
     days = _day_runs(runs, what)
     by_mode = {r.mode: r for r in days}
     if "centralized" not in by_mode or "distributed" not in by_mode:
-        raise SkippedFigureError(f"{what}: needs a centralized and a distributed 24-hour run (have: "
+        raise FigureSkipped(f"{what}: needs a centralized and a distributed 24-hour run (have: "
                       f"{', '.join(r.name for r in days)})")
     return by_mode["centralized"], by_mode["distributed"]
 
@@ -241,7 +238,7 @@ def _soc_figure(runs: Sequence[RunData], cfg: SystemConfig, out: Path, which: st
     else:
         found = [r for r in _day_runs(runs, what) if r.mode == which]
         if not found:
-            raise SkippedFigureError(f"{what}: needs a {which} 24-hour run with topic {SUMMARY}")
+            raise FigureSkipped(f"{what}: needs a {which} 24-hour run with topic {SUMMARY}")
         central = dist = found[0]
     assert central.summary is not None and dist.summary is not None
     n = min(central.summary.n_periods, dist.summary.n_periods)
@@ -294,6 +291,6 @@ def make_all(runs: Sequence[RunData], cfg: SystemConfig, out: Path) -> tuple[lis
     for draw in FIGURES:
         try:
             figures.append(draw(runs, cfg, out))
-        except SkippedFigureError as why:
+        except FigureSkipped as why:
             skipped.append(str(why))
     return figures, skipped

@@ -1,4 +1,9 @@
-"""Small helpers shared by the ROS nodes: parameter loading, diagnostics, process entry."""
+"""What every ROS adapter of this project shares: QoS, parameters, diagnostics, lifecycle, process entry.
+
+This is the one module both packages' nodes import rclpy helpers from (the plant's in
+:mod:`grid_sim_node.ros`, the controllers' in :mod:`bess_dist_ctrl.ros`); the ROS-free layers below
+(:mod:`bess_msgs_py`, the model, the round machines) never import it.
+"""
 
 from __future__ import annotations
 
@@ -22,34 +27,116 @@ except ImportError:  # pragma: no cover - older system rclpy
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.publisher import Publisher
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from bess_msgs_py import topics
-from grid_sim_node.config import DEFAULT_SYSTEM_FILE, ConfigError, SystemConfig, load_system
+from bess_msgs_py.errors import ConfigError
+from grid_sim_node.config import DEFAULT_SYSTEM_FILE, SystemConfig, load_system
+from grid_sim_node.ros import timing
 
-CASES = ("static", "day")
+# Synchronous rounds: nothing may be lost (reliable; the depth covers many rounds of backlog for the
+# recorder). Volatile, not transient local: keeping a history for late joiners costs ~15 % of every
+# message's CPU, and the plant starts period 0 only when every round topic has all its subscribers.
+ROUND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+# Recorder subscriptions: reliable and deep (it is never part of a round).
+RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
 
 
 def declare_common(node: Node) -> None:
     """Declare the parameters every node of this project has."""
     node.declare_parameter("config_file", str(DEFAULT_SYSTEM_FILE))
-    node.declare_parameter("diagnostics_period_s", 1.0)  # wall seconds between OK reports (0 = every one)
+    node.declare_parameter("diagnostics_period_s", timing.DIAGNOSTICS_PERIOD_S)  # wall s between OK reports
     node.declare_parameter("expected_recorders", 1)  # recorders every round topic must reach
-    node.declare_parameter("match_timeout_s", 20.0)  # how long activation waits for the round's subscribers
+    node.declare_parameter("match_timeout_s", timing.MATCH_TIMEOUT_S)  # activation's wait for subscribers
+
+
+def seconds_parameter(node: Node, name: str, positive: bool = False) -> float:
+    """A parameter holding seconds, checked: a finite number >= 0 (> 0 if ``positive``); ConfigError otherwise."""
+    value = node.get_parameter(name).value
+    ok = not isinstance(value, bool) and isinstance(value, int | float) and 0 <= value < math.inf
+    if not ok or (positive and value <= 0):
+        bound = "> 0" if positive else ">= 0"
+        raise ConfigError("parameter", name, f"expected a finite number of seconds {bound}, got {value!r}")
+    return float(value)
+
+
+def integer_parameter(node: Node, name: str, low: int = 0) -> int:
+    """A parameter holding an integer >= ``low``; ConfigError otherwise."""
+    value = node.get_parameter(name).value
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ConfigError("parameter", name, f"expected an integer >= {low}, got {value!r}")
+    return value
+
+
+def choice_parameter(node: Node, name: str, choices: tuple[str, ...]) -> str:
+    """A parameter holding one of ``choices``; ConfigError otherwise."""
+    value = node.get_parameter(name).value
+    if value not in choices:
+        raise ConfigError("parameter", name, f"expected one of {choices}, got {value!r}")
+    return value
 
 
 def load_config(node: Node) -> SystemConfig:
-    """Load the system file named by the ``config_file`` parameter; raise ConfigError with a clear message."""
+    """Check the common parameters and load the system file named by ``config_file``; ConfigError if bad."""
     for name in ("diagnostics_period_s", "match_timeout_s"):
-        seconds = node.get_parameter(name).value
-        if isinstance(seconds, bool) or not isinstance(seconds, int | float) or not 0 <= seconds < math.inf:
-            raise ConfigError("parameter", name, f"expected seconds >= 0, got {seconds!r}")
-    recorders = node.get_parameter("expected_recorders").value
-    if isinstance(recorders, bool) or not isinstance(recorders, int) or recorders < 0:
-        raise ConfigError("parameter", "expected_recorders", f"expected an integer >= 0, got {recorders!r}")
+        seconds_parameter(node, name)
+    integer_parameter(node, "expected_recorders")
     path = node.get_parameter("config_file").get_parameter_value().string_value
     return load_system(path)
+
+
+def to_ros_message(message: object) -> object:
+    """An rclpy ``std_msgs/Float64MultiArray`` of a labelled :mod:`bess_msgs_py.messages` dataclass."""
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+    dims, data = message.dims_and_data()  # type: ignore[attr-defined]
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride) for label, size, stride in dims]
+    msg.layout.data_offset = 0
+    msg.data = data.tolist()
+    return msg
+
+
+class Entities:
+    """The publishers, subscriptions and timers a managed node creates at configure, so that cleanup
+    and shutdown destroy exactly those (in reverse order) and a later configure starts from none."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self._made: list[tuple[Callable[[object], object], object]] = []
+
+    def publisher(self, *args: object, **kwargs: object) -> Publisher:
+        pub = self.node.create_publisher(*args, **kwargs)
+        self._made.append((self.node.destroy_publisher, pub))
+        return pub
+
+    def subscription(self, *args: object, **kwargs: object) -> object:
+        sub = self.node.create_subscription(*args, **kwargs)
+        self._made.append((self.node.destroy_subscription, sub))
+        return sub
+
+    def timer(self, period_s: float, callback: Callable[[], None]) -> object:
+        """A steady-clock timer (wall time, not sim time)."""
+        timer = self.node.create_timer(period_s, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._made.append((self.node.destroy_timer, timer))
+        return timer
+
+    def destroy(self) -> None:
+        """Destroy everything made, newest first."""
+        while self._made:
+            destroy, entity = self._made.pop()
+            destroy(entity)
+
+    def __len__(self) -> int:
+        return len(self._made)
 
 
 def diagnostic(node: Node, level: int, message: str, values: dict[str, object]) -> DiagnosticArray:
@@ -73,10 +160,10 @@ class DiagnosticsPublisher:
     (diagnostic_updater's 1 Hz convention; a sim-time minute lasts a few milliseconds here), anything
     not OK at once. Each report counts the OK reports folded into it (``ok_reports_skipped``)."""
 
-    def __init__(self, node: Node) -> None:
+    def __init__(self, node: Node, entities: Entities) -> None:
         self.node = node
         self.period_s = float(node.get_parameter("diagnostics_period_s").value)  # checked by load_config
-        self.pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.DIAGNOSTICS_QOS)
+        self.pub = entities.publisher(DiagnosticArray, topics.DIAGNOSTICS, DIAGNOSTICS_QOS)
         self._last = -math.inf
         self._skipped = 0
 
@@ -100,11 +187,11 @@ def unmatched(needs: dict[Publisher, int], timeout_s: float) -> list[tuple[str, 
         short = [(pub.topic_name, got, n) for pub, n in needs.items() if (got := pub.get_subscription_count()) < n]
         if not short or time.monotonic() > end:
             return short
-        time.sleep(0.01)
+        time.sleep(timing.MATCH_POLL_S)
 
 
 def activate_when_matched(node: LifecycleNode, peers: dict[Publisher, int]) -> TransitionCallbackReturn:
-    """``on_activate`` of a node that takes part in rounds: succeed (and set ``node.active``) once every
+    """``on_activate`` of a node that takes part in rounds: succeed once every
     publisher is matched by its ``peers`` (the plant, the neighbours) plus ``expected_recorders``
     recorders, within ``match_timeout_s``; otherwise fail, naming the topic.
 
@@ -120,15 +207,10 @@ def activate_when_matched(node: LifecycleNode, peers: dict[Publisher, int]) -> T
         node.get_logger().error(f"not activating: {topic}: {got} matched subscribers after {timeout_s:g} s, "
                                 f"expected {n} (plant or neighbours, plus expected_recorders)")
         return TransitionCallbackReturn.FAILURE
-    node.active = True
     return TransitionCallbackReturn.SUCCESS
 
 
-STOP_POLL_S = 0.1
-FLUSH_TIMEOUT_S = 5.0
-
-
-def flush_publishers(node: Node, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
+def flush_publishers(node: Node, timeout_s: float = timing.FLUSH_TIMEOUT_S) -> bool:
     """Wait (at most ``timeout_s`` in all) until every reliable publisher's messages are acknowledged by
     all its subscribers, so a lagging recorder still gets the last rounds before this process exits."""
     end = time.monotonic() + timeout_s
@@ -146,8 +228,8 @@ def run_node(factory: Callable[[], Node]) -> int:
     ``spin_once`` calls: with the events executor that halves the CPU of every message received
     (ping-pong: about 145 -> 70 us per round trip). The signal only sets a flag (no
     KeyboardInterrupt raised inside a callback); a steady-clock timer polls it every
-    ``STOP_POLL_S`` and completes the future the executor waits on; then ``close()`` may still
-    publish before the context shuts down.
+    ``timing.STOP_POLL_S`` and completes the future the executor waits on; then ``close()`` may
+    still publish before the context shuts down.
     """
     rclpy.init(args=sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
@@ -164,7 +246,7 @@ def run_node(factory: Callable[[], Node]) -> int:
             if (stop.is_set() or not rclpy.ok()) and not stopped.done():
                 stopped.set_result(True)
 
-        node.create_timer(STOP_POLL_S, _poll_stop, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        node.create_timer(timing.STOP_POLL_S, _poll_stop, clock=Clock(clock_type=ClockType.STEADY_TIME))
         while rclpy.ok() and not stopped.done():
             executor.spin_until_future_complete(stopped, timeout_sec=1.0)
     except ExternalShutdownException:

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bess_dist_ctrl.zones import ZoneModel
 from grid_sim_node.battery import power_bounds
+from grid_sim_node.zones import ZoneModel
 
 PAPER_EXACT = "paper_exact"
 ACCELERATED = "accelerated"

@@ -15,7 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from grid_sim_node.battery import regulation_cost_pu
 from grid_sim_node.config import SystemConfig
+from grid_sim_node.numbering import reduced_index
 
 
 @dataclass(frozen=True)
@@ -58,7 +60,7 @@ def period_problem(cfg: SystemConfig, p_base: np.ndarray, q_base: np.ndarray, en
         v0=cfg.source_voltage_pu,
         v_lower=cfg.v_lower_pu,
         v_upper=cfg.v_upper_pu,
-        bess_index=np.asarray(spec.nodes) - 2,
+        bess_index=reduced_index(spec.nodes),
         p_max=spec.p_max_pu,
         q_max=spec.q_max_pu,
         energy_min=spec.soc_min * spec.energy_capacity_puh,
@@ -74,5 +76,4 @@ def regulation_cost(problem: PeriodProblem, r_bb: np.ndarray, p_bess: np.ndarray
 
     ``r_bb`` is R restricted to the BESS nodes (:meth:`grid_sim_node.feeder.Feeder.r_block`).
     """
-    w = problem.energy_gap + problem.period_h * np.asarray(p_bess)
-    return float(problem.k_weight * w @ r_bb @ w)
+    return regulation_cost_pu(problem.k_weight, problem.energy_gap, problem.period_h, r_bb, p_bess)

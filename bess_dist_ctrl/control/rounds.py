@@ -1,0 +1,340 @@
+"""The controller side of the round protocol as ROS-free state machines (rules: :mod:`bess_msgs_py.protocol`).
+
+:class:`ZoneRound` is one BESS zone controller around its :class:`ZoneAgent`; :class:`CentralRound`
+the centralised controller around its QP. They take events (a message arrived, a deadline check, a
+lifecycle change) and return actions (messages to send, rejections, reports); the ROS nodes
+(:mod:`bess_dist_ctrl.ros`) and the in-process run (:mod:`bess_dist_ctrl.control.inprocess`) both
+drive them. Time enters only as the ``now_s`` argument of the events (a steady clock, s), so a
+deadline is an event and a test can drive one without waiting.
+
+Zone round (the plant decides when a period ends):
+
+- measurement ``(t, 0)``: begin the period; send multipliers ``(t, 1)``;
+- measurement ``(t, k >= 1)``: dual update with the measured voltages; send multipliers ``(t, k + 1)``;
+- once every neighbour's multipliers ``(t, k)`` are in: the Lagrangian minimiser, clipped into the
+  BESS limits; send setpoint ``(t, k)`` carrying the figures of update ``k - 1`` (``+inf`` for ``k = 1``).
+  A setpoint computed after the period's last update is speculative and simply not applied
+  (``compute_setpoint`` only caches the iterate, so the agent's state is the same either way);
+- a neighbour silent for ``neighbour_timeout_s`` after the measurement: its last packet (or zeros)
+  is used and it is not waited for again until it speaks;
+- deactivate: send a hold (setpoint ``(t, 0)`` at P = Q = 0 clipped into the limits) and stop answering.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bess_dist_ctrl.control.central_qp import CentralizedSolver
+from bess_dist_ctrl.control.dual_ascent import StepRule, ZoneAgent, ZonePeriodData
+from bess_dist_ctrl.control.problem import PeriodProblem, period_problem
+from bess_msgs_py import topics
+from bess_msgs_py.errors import MessageRejected
+from bess_msgs_py.messages import GridState, Multipliers, Setpoint, ZoneMeasurement
+from bess_msgs_py.protocol import HOLD_ITERATION, StopRule, check_fresh
+from grid_sim_node.battery import limit_setpoints
+from grid_sim_node.config import SystemConfig
+from grid_sim_node.feeder import Feeder
+from grid_sim_node.limits import count_outside
+from grid_sim_node.numbering import reduced_index
+from grid_sim_node.rounds import Rejected, Send
+from grid_sim_node.zones import ZoneModel
+
+CLIP_TOL = 1e-12  # a setpoint counts as clipped when the limits moved it by more than this, p.u.
+
+
+@dataclass(frozen=True)
+class ZonePeriodReport:
+    """One zone's account of a period, sent when the next one begins (or at shutdown)."""
+
+    bess_node: int
+    period: int
+    converged: bool
+    max_voltage_change_pu: float
+    primal_residual_pu: float
+    rejected_messages: int
+    stats: dict[str, int]
+
+
+@dataclass(frozen=True)
+class NeighboursMissing:
+    """Neighbours that stayed silent past the deadline; their last packets stand in."""
+
+    bess_node: int
+    period: int
+    iteration: int
+    missing: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class CentralReport:
+    """One period solved by the centralised controller."""
+
+    period: int
+    status: str
+    elastic: bool
+    solve_ms: float
+    clipped_units: int
+    rejected_messages: int
+
+
+@dataclass(frozen=True)
+class ZoneLimits:
+    """What a zone agent knows of its BESS and the band, for every period (the rest comes with the measurement)."""
+
+    energy_ref_puh: float
+    energy_min_puh: float
+    energy_max_puh: float
+    p_max: float
+    q_max: float
+    v_lower: float
+    v_upper: float
+    k_weight: float
+    period_h: float
+
+    @classmethod
+    def of(cls, model: ZoneModel, problem: PeriodProblem) -> ZoneLimits:
+        """The limits of zone ``model`` in a period problem (only that zone's entries are read)."""
+        z = model.zone_id
+        return cls(float(problem.energy_ref[z]), float(problem.energy_min[z]), float(problem.energy_max[z]),
+                   float(problem.p_max[z]), float(problem.q_max[z]), problem.v_lower, problem.v_upper,
+                   problem.k_weight, problem.period_h)
+
+    @classmethod
+    def from_config(cls, model: ZoneModel, cfg: SystemConfig) -> ZoneLimits:
+        """The limits of zone ``model`` of the feeder described by ``cfg``."""
+        m, k = cfg.buses.n_nodes - 1, len(cfg.bess.nodes)
+        return cls.of(model, period_problem(cfg, np.zeros(m), np.zeros(m), np.zeros(k)))
+
+    def period_data(self, p_base: np.ndarray, q_base: np.ndarray, energy_puh: float) -> ZonePeriodData:
+        """The agent's data of one period from its zone's base injections and its BESS energy."""
+        return ZonePeriodData(p_base=np.asarray(p_base, dtype=float), q_base=np.asarray(q_base, dtype=float),
+                              energy_puh=float(energy_puh), energy_ref_puh=self.energy_ref_puh,
+                              energy_min_puh=self.energy_min_puh, energy_max_puh=self.energy_max_puh,
+                              p_max=self.p_max, q_max=self.q_max, v_lower=self.v_lower, v_upper=self.v_upper,
+                              k_weight=self.k_weight, period_h=self.period_h)
+
+
+def zone_period_data(model: ZoneModel, problem: PeriodProblem) -> ZonePeriodData:
+    """Slice the period problem down to what one zone agent may know."""
+    return ZoneLimits.of(model, problem).period_data(problem.p_base[model.nodes], problem.q_base[model.nodes],
+                                                     float(problem.energy_puh[model.zone_id]))
+
+
+def _fresh_stats() -> dict[str, int]:
+    return {"clipped": 0, "voltage_violations": 0, "missing_neighbour_events": 0, "iterations": 0,
+            "late_packets": 0}
+
+
+@dataclass
+class ZoneRound:
+    """One zone controller's side of the rounds (see the module docstring)."""
+
+    model: ZoneModel
+    rule: StepRule
+    limits: ZoneLimits
+    bess_nodes: Sequence[int]  # every BESS node of the feeder, in zone-id order
+    stop: StopRule  # only for the report: the plant decides when a period ends
+    neighbour_timeout_s: float = math.inf
+    active: bool = True
+    agent: ZoneAgent = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.agent = ZoneAgent(self.model, self.rule)
+        self.bess_node = self.model.bess_node
+        self.neighbours = [self.bess_nodes[z] for z in self.model.neighbour_zones]
+        self.neighbour_zone = {self.bess_nodes[z]: z for z in self.model.neighbour_zones}
+        self.expected_from = {nb: self.model.remote_node_numbers_of(z) for nb, z in self.neighbour_zone.items()}
+        self.zone_nodes = self.model.node_numbers
+        self.period = -1
+        self.waiting = 0  # iteration whose setpoint is due (neighbour packets awaited)
+        self.stamp_s = 0.0
+        self.wait_since_s = 0.0
+        self.report = (math.inf, math.inf)  # figures of the last dual update
+        self.rejected = 0
+        self.stats = _fresh_stats()
+        self.data: ZonePeriodData | None = None
+        self._computed: tuple[int, int] | None = None
+        self._packets: dict[tuple[int, int], dict[int, Multipliers]] = {}
+        self._last_packet: dict[int, Multipliers] = {}
+        self._silent: set[int] = set()  # neighbours that timed out: not waited for until they speak again
+
+    # --- lifecycle events --------------------------------------------------------------------------
+    def activate(self) -> list:
+        """Answer rounds again from the next measurement on."""
+        self.active = True
+        return []
+
+    def deactivate(self, stamp_s: float) -> list:
+        """Step out: hold the BESS at P = Q = 0 clipped into the limits of the current period."""
+        self.active = False
+        p, q = self.agent.limit(0.0, 0.0) if self.data is not None else (0.0, 0.0)
+        return [Send(topics.setpoint(self.bess_node),
+                     Setpoint(max(self.period, 0), HOLD_ITERATION, stamp_s, p, q, 0.0, 0.0))]
+
+    # --- message events ----------------------------------------------------------------------------
+    def on_measurement(self, m: ZoneMeasurement, now_s: float) -> list:
+        """The plant's measurement of this zone."""
+        if not self.active:
+            return []
+        topic = topics.zone_measurement(self.bess_node)
+        try:
+            if m.zone_nodes != self.zone_nodes:
+                raise MessageRejected(topic, f"zone nodes {m.zone_nodes} are not this zone's {self.zone_nodes}")
+            if m.iteration == 0:
+                if m.period <= self.period:
+                    raise MessageRejected(topic, f"stale: period {m.period} already started")
+            else:
+                check_fresh(topic, (m.period, m.iteration), (self.period, self.waiting))
+                if (m.period, m.iteration) != (self.period, self.waiting):
+                    raise MessageRejected(topic, f"unexpected round {(m.period, m.iteration)}")
+        except MessageRejected as err:
+            return self._reject(err)
+        actions: list = []
+        if m.iteration == 0:
+            if self.period >= 0:
+                actions.append(self.period_report())
+            self._begin_period(m)
+            nxt = 1
+        else:
+            self.report = self.agent.update(m.bus_voltage_pu)
+            self.stats["iterations"] = m.iteration
+            self.stats["voltage_violations"] += count_outside(m.bus_voltage_pu, self.limits.v_lower,
+                                                              self.limits.v_upper)
+            nxt = m.iteration + 1
+        self.waiting = nxt
+        self.stamp_s = m.stamp_s
+        self.wait_since_s = now_s
+        values = self.agent.boundary_multipliers()
+        actions.append(Send(topics.multipliers(self.bess_node),
+                            Multipliers(self.period, nxt, self.stamp_s, self.model.boundary_node_numbers,
+                                        values[0], values[1])))
+        return actions + self._try_compute()
+
+    def on_multipliers(self, neighbour: int, mm: Multipliers, now_s: float) -> list:
+        """A neighbour zone's boundary multipliers."""
+        topic = topics.multipliers(neighbour)
+        try:
+            if neighbour not in self.expected_from:
+                raise MessageRejected(topic, f"BESS {neighbour} is not a neighbour of zone {self.bess_node}")
+            lacking = self.expected_from[neighbour] - set(mm.boundary_nodes)
+            if lacking:
+                raise MessageRejected(topic, f"lacks boundary nodes {sorted(lacking)} adjacent to this zone")
+            if mm.period < self.period:  # speculative packet of a period that has ended: not an error
+                self.stats["late_packets"] += 1
+                return []
+            if mm.period == self.period:
+                check_fresh(topic, (mm.period, mm.iteration), (self.period, self.waiting))
+        except MessageRejected as err:
+            return self._reject(err)
+        self._silent.discard(neighbour)
+        self._packets.setdefault((mm.period, mm.iteration), {})[neighbour] = mm
+        self._last_packet[neighbour] = mm
+        return self._try_compute() if self.active else []
+
+    def on_tick(self, now_s: float) -> list:
+        """Deadline check: neighbours silent for ``neighbour_timeout_s`` since the measurement are passed over."""
+        if not self.active or self.period < 0 or self._computed == (self.period, self.waiting):
+            return []
+        if now_s - self.wait_since_s <= self.neighbour_timeout_s:
+            return []
+        got = self._packets.get((self.period, self.waiting), {})
+        missing = tuple(nb for nb in self.neighbours if nb not in got)
+        self._silent.update(missing)
+        self.stats["missing_neighbour_events"] += 1
+        return [NeighboursMissing(self.bess_node, self.period, self.waiting, missing),
+                *self._try_compute(force=True)]
+
+    # --- reports -----------------------------------------------------------------------------------
+    def period_report(self) -> ZonePeriodReport:
+        """The account of the current period so far."""
+        return ZonePeriodReport(self.bess_node, self.period, self.stop.met(*self.report), self.report[0],
+                                self.report[1], self.rejected, dict(self.stats))
+
+    # --- internals ---------------------------------------------------------------------------------
+    def _begin_period(self, m: ZoneMeasurement) -> None:
+        self.data = self.limits.period_data(m.p_base_pu, m.q_base_pu, m.energy_puh)
+        self.agent.begin_period(self.data)
+        self.period = m.period
+        self.report = (math.inf, math.inf)
+        self.stats = _fresh_stats()
+        self._packets = {key: v for key, v in self._packets.items() if key[0] >= m.period}
+
+    def _try_compute(self, force: bool = False) -> list:
+        key = (self.period, self.waiting)
+        if self.period < 0 or self.waiting == 0 or self._computed == key:
+            return []
+        got = self._packets.get(key, {})
+        if not force and any(nb not in got and nb not in self._silent for nb in self.neighbours):
+            return []
+        packets = {}
+        for nb in self.neighbours:
+            mm = got.get(nb) or self._last_packet.get(nb)
+            if mm is None:  # never heard of: zero multipliers at its boundary
+                nodes = sorted(self.expected_from[nb])
+                packets[self.neighbour_zone[nb]] = (nodes, np.zeros((2, len(nodes))))
+            else:
+                packets[self.neighbour_zone[nb]] = mm.packet()
+        it = self.agent.compute_setpoint(self.agent.remote_from_packets(packets))
+        raw_p, raw_q = it.p_pu[self.model.bess_local], it.q_pu[self.model.bess_local]
+        p, q = self.agent.limit(it.p_setpoint_pu, it.q_setpoint_pu)  # belt and braces: never out of limits
+        if abs(p - raw_p) > CLIP_TOL or abs(q - raw_q) > CLIP_TOL:
+            self.stats["clipped"] += 1
+        self._packets.pop(key, None)
+        self._computed = key  # ``waiting`` stays until the measurement of this round arrives
+        return [Send(topics.setpoint(self.bess_node), Setpoint(self.period, self.waiting, self.stamp_s, p, q,
+                                                                *self.report))]
+
+    def _reject(self, err: MessageRejected) -> list:
+        self.rejected += 1
+        return [Rejected(err.topic, err.reason)]
+
+
+class CentralRound:
+    """The centralised controller's side: one exact QP per period, setpoints ``(t, 1)`` within the limits."""
+
+    def __init__(self, cfg: SystemConfig, feeder: Feeder) -> None:
+        self.cfg = cfg
+        self.bess_nodes = list(cfg.bess.nodes)
+        self.solver = CentralizedSolver(feeder, reduced_index(cfg.bess.nodes), cfg.soc_weight_k, cfg.control.period_h)
+        self.state_nodes = list(range(2, cfg.buses.n_nodes + 1))
+        self.active = True
+        self.last_period = -1
+        self.rejected = 0
+
+    def activate(self) -> list:
+        """Answer periods again."""
+        self.active = True
+        return []
+
+    def deactivate(self, stamp_s: float) -> list:
+        """Hold every BESS at P = Q = 0 (always within the limits) and stop answering."""
+        self.active = False
+        return [Send(topics.setpoint(b), Setpoint(max(self.last_period, 0), HOLD_ITERATION, stamp_s, 0.0, 0.0,
+                                                  0.0, 0.0)) for b in self.bess_nodes]
+
+    def on_state(self, st: GridState) -> list:
+        """The plant's full state of a period: solve and answer every BESS."""
+        if not self.active:
+            return []
+        if st.state_nodes != self.state_nodes or st.bess_nodes != self.bess_nodes:
+            return self._reject("node or BESS list differs from the configuration")
+        if st.period <= self.last_period:
+            return self._reject(f"stale: period {st.period} already solved")
+        cfg = self.cfg
+        sol = self.solver.solve(period_problem(cfg, st.p_base_pu, st.q_base_pu, st.energy_puh))
+        lim = limit_setpoints(cfg.bess, st.energy_puh, sol.p_pu, sol.q_pu, cfg.control.period_h)
+        self.last_period = st.period
+        actions: list = [Send(topics.setpoint(b), Setpoint(st.period, 1, st.stamp_s, float(lim.p_pu[z]),
+                                                          float(lim.q_pu[z]), 0.0, 0.0))
+                         for z, b in enumerate(self.bess_nodes)]
+        actions.append(CentralReport(st.period, sol.status, sol.elastic, sol.solve_ms, int(lim.clipped.sum()),
+                                     self.rejected))
+        return actions
+
+    def _reject(self, reason: str) -> list:
+        self.rejected += 1
+        return [Rejected(topics.GRID_STATE, reason)]

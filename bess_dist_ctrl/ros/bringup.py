@@ -1,0 +1,263 @@
+"""Start a whole feeder as separate OS processes, run one case to its end, record it, stop cleanly.
+
+    python -m bess_dist_ctrl.bringup --mode distributed|centralized|none --case static|day \
+        --bag bags/NAME [--namespace /feeder_a] [--plant lindistflow|distflow] [--periods N]
+
+Processes: recorder, plant (``grid_sim``), and for ``distributed`` one ``bess_ctrl_<N>`` per BESS, for
+``centralized`` one ``central_ctrl``. Bringup itself is a small ROS node: it waits until the
+recorder's subscriptions are in the graph, drives configure/activate through each managed node's
+``change_state`` service (controllers first, the plant last: activating the plant starts the
+case), waits for the last ``grid/period_summary``, then stops every process with SIGINT (recorder
+last, so the bag closes after the final messages) and prints a one-line JSON summary on stdout.
+Ctrl-C does the same clean stop. The ROS environment (ROS_DOMAIN_ID, discovery range) is inherited;
+the clock is remapped into the namespace (``/clock:=<ns>/clock``) so two feeders do not cross-talk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import rclpy
+import yaml
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState
+from rclpy._rclpy_pybind11 import NodeNameNonExistentError
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import Float64MultiArray
+
+from bess_msgs_py import topics
+from bess_msgs_py.errors import BessError, LaunchError
+from bess_msgs_py.messages import PeriodSummary
+from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, PLANT_MODELS, PLANT_MODES
+from grid_sim_node.config import CONFIG_DIR, DEFAULT_SYSTEM_FILE, load_system
+from grid_sim_node.ros import timing
+from grid_sim_node.ros.common import ROUND_QOS
+
+ROOT = CONFIG_DIR.parent
+PARAMS_DIR = CONFIG_DIR / "ros"
+RECORDER_NICE = 10
+ZONE_MODULE = "bess_dist_ctrl"  # the documented entry points (python -m ...)
+CENTRAL_MODULE = "bess_dist_ctrl.centralized"
+RECORDER_MODULE = "bess_dist_ctrl.recorder"
+PLANT_MODULE = "grid_sim_node"
+
+
+def renice(pid: int, nice: int) -> None:
+    """Set the nice value of every thread of process ``pid`` (Linux ``/proc``); best effort."""
+    try:
+        threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return
+    for tid in threads:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except OSError:
+            continue
+
+
+def node_command(module: str, name: str, namespace: str, params: dict[str, object], params_file: str) -> list[str]:
+    """The command line of one node process."""
+    cmd = [sys.executable, "-m", module, "--ros-args", "-r", f"__node:={name}",
+           "--params-file", str(PARAMS_DIR / params_file)]
+    if namespace:
+        cmd += ["-r", f"__ns:={namespace}", "-r", f"/clock:={namespace}/clock"]
+    for key, value in params.items():
+        cmd += ["-p", f"{key}:={value}"]
+    return cmd
+
+
+def params_file_value(path: Path, name: str, default: float) -> float:
+    """The value of parameter ``name`` in a ``/**: ros__parameters:`` file, or ``default`` if it has none."""
+    tree = yaml.safe_load(path.read_text()) or {}
+    value = tree.get("/**", {}).get("ros__parameters", {}).get(name, default)
+    return float(value)
+
+
+class Bringup:
+    """Owns the child processes and the small ROS node that drives them."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.ns = args.namespace.rstrip("/")
+        if self.ns and not self.ns.startswith("/"):
+            self.ns = "/" + self.ns
+        self.cfg = load_system(args.config)
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+        self.summaries: dict[int, PeriodSummary] = {}
+        self.n_periods = args.periods or self.cfg.case_periods(args.case)
+        # activation may itself wait match_timeout_s (as the nodes' parameter files set it) for its peers
+        self.transition_timeout_s = timing.transition_timeout_s(max(
+            params_file_value(PARAMS_DIR / f, "match_timeout_s", timing.MATCH_TIMEOUT_S)
+            for f in ("controller.yaml", "centralized.yaml")))
+
+    def _spawn(self, module: str, name: str, params: dict[str, object], params_file: str) -> None:
+        base = {"config_file": self.args.config}
+        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        cmd = node_command(module, name, self.ns, {**base, **params}, params_file)
+        proc = subprocess.Popen(cmd, env=env, stdout=sys.stderr, stderr=sys.stderr, start_new_session=True)
+        self.procs.append((name, proc))
+
+    def start(self) -> list[str]:
+        """Spawn all processes; return the managed node names in activation order."""
+        a = self.args
+        self._spawn(RECORDER_MODULE, "recorder", {"bag": str(Path(a.bag).resolve())}, "recorder.yaml")
+        managed: list[str] = []
+        if a.mode == DISTRIBUTED:
+            for b in self.cfg.bess.nodes:
+                self._spawn(ZONE_MODULE, f"bess_ctrl_{b}", {"bess_node": b}, "controller.yaml")
+                managed.append(f"bess_ctrl_{b}")
+        elif a.mode == CENTRALIZED:
+            self._spawn(CENTRAL_MODULE, "central_ctrl", {}, "centralized.yaml")
+            managed.append("central_ctrl")
+        self._spawn(PLANT_MODULE, "grid_sim", {"case": a.case, "mode": a.mode, "plant_model": a.plant,
+                                                  "periods": a.periods}, "grid_sim.yaml")
+        managed.append("grid_sim")
+        return managed
+
+    def _lower_priority_of_non_round_processes(self) -> None:
+        """Once every node is active (discovery is done), the recorder and bringup itself step back:
+        neither is part of a round, and on 2 cores the recorder would otherwise take CPU from the plant
+        and the controllers in the middle of one; it catches up between rounds (1000 messages of
+        history per topic). Not earlier: starved during start-up, their discovery lags and service
+        calls time out. Linux: every thread of the recorder; elsewhere nothing changes."""
+        for name, proc in self.procs:
+            if name == "recorder":
+                renice(proc.pid, RECORDER_NICE)
+        renice(os.getpid(), RECORDER_NICE)
+
+    def _check_children(self) -> None:
+        for name, proc in self.procs:
+            if proc.poll() is not None:
+                raise LaunchError(f"process {name} exited early with code {proc.returncode}")
+
+    def _spin_until(self, node: Node, done, timeout_s: float, what: str) -> None:
+        end = time.monotonic() + timeout_s
+        while not done():
+            if time.monotonic() > end:
+                raise LaunchError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+            self._check_children()
+            rclpy.spin_once(node, timeout_sec=0.05)
+
+    def change_state(self, node: Node, target: str, transition: int) -> None:
+        client = node.create_client(ChangeState, f"{self.ns}/{target}/change_state")
+        self._spin_until(node, lambda: client.service_is_ready(), timing.SERVICE_TIMEOUT_S, f"{target}/change_state")
+        future = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
+        self._spin_until(node, future.done, self.transition_timeout_s, f"{target} transition {transition}")
+        if not future.result().success:
+            raise LaunchError(f"{target}: transition {transition} failed (see its log for the reason)")
+        node.destroy_client(client)
+
+    def _recorder_ready(self, node: Node) -> bool:
+        try:
+            subs = node.get_subscriber_names_and_types_by_node("recorder", self.ns or "/")
+        except NodeNameNonExistentError:  # not yet discovered
+            return False
+        names = {n for n, _ in subs}
+        return node.resolve_topic_name(topics.PERIOD_SUMMARY) in names and len(names) >= 4
+
+    def run(self) -> dict[str, object]:
+        node = rclpy.create_node("bringup", namespace=self.ns or None)
+        node.create_subscription(Float64MultiArray, topics.PERIOD_SUMMARY, self._on_summary, ROUND_QOS,
+                                 raw=True)
+        t0 = time.monotonic()
+        try:
+            managed = self.start()
+            self._spin_until(node, lambda: self._recorder_ready(node), timing.RECORDER_READY_TIMEOUT_S,
+                             "the recorder's subscriptions")
+            for name in managed:
+                self.change_state(node, name, Transition.TRANSITION_CONFIGURE)
+            for name in managed:
+                self.change_state(node, name, Transition.TRANSITION_ACTIVATE)
+            t_active = time.monotonic()
+            self._lower_priority_of_non_round_processes()
+            self._spin_until(node, lambda: len(self.summaries) >= self.n_periods, self.args.timeout,
+                             "the last period summary")
+            t_done = time.monotonic()
+            end = time.monotonic() + timing.DRAIN_S  # the recorder matches late publishers, drains the last messages
+            while time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=0.05)
+        finally:
+            codes = self.stop()
+            node.destroy_node()
+        iterations = [self.summaries[t].iterations for t in sorted(self.summaries)]
+        return {"mode": self.args.mode, "case": self.args.case, "namespace": self.ns, "bag": str(self.args.bag),
+                "periods": len(self.summaries), "iterations_total": int(sum(iterations)),
+                "iterations_max": int(max(iterations, default=0)),
+                "startup_s": round(t_active - t0, 3), "run_s": round(t_done - t_active, 3), "exit_codes": codes}
+
+    def _on_summary(self, msg: bytes) -> None:
+        s = PeriodSummary.from_msg(msg, topics.PERIOD_SUMMARY)
+        self.summaries[s.period] = s
+
+    def stop(self) -> dict[str, int | None]:
+        """SIGINT every child (recorder last) and wait; kill only what does not stop within STOP_TIMEOUT_S."""
+        codes: dict[str, int | None] = {}
+        ordered = [p for p in self.procs if p[0] != "recorder"] + [p for p in self.procs if p[0] == "recorder"]
+        for group in (ordered[:-1], ordered[-1:]):
+            for _, proc in group:
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGINT)
+            for name, proc in group:
+                try:
+                    codes[name] = proc.wait(timeout=timing.STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    codes[name] = proc.wait()
+        return codes
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mode", choices=PLANT_MODES, required=True)
+    ap.add_argument("--case", choices=CASES, required=True)
+    ap.add_argument("--bag", required=True, help="output bag directory (must not exist, unless --overwrite)")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing bag directory at --bag")
+    ap.add_argument("--namespace", default="")
+    ap.add_argument("--plant", choices=PLANT_MODELS, default="lindistflow")
+    ap.add_argument("--periods", type=int, default=0, help="run only the first N periods (0 = whole case)")
+    ap.add_argument("--config", default=str(DEFAULT_SYSTEM_FILE))
+    ap.add_argument("--timeout", type=float, default=3600.0, help="seconds to wait for the case to finish")
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    bag = Path(args.bag)
+    if bag.exists() and not args.overwrite:
+        print(f"bringup: bag {args.bag} exists already (pass --overwrite to replace it)", file=sys.stderr)
+        return 2
+    if bag.exists():
+        if not (bag / "metadata.yaml").exists():
+            print(f"bringup: {args.bag} is not a bag directory; not replacing it", file=sys.stderr)
+            return 2
+        shutil.rmtree(bag)
+    Path(args.bag).parent.mkdir(parents=True, exist_ok=True)
+    rclpy.init(args=["--ros-args"], signal_handler_options=SignalHandlerOptions.NO)
+    bringup = Bringup(args)
+    try:
+        summary = bringup.run()
+    except KeyboardInterrupt:
+        print("bringup: interrupted; processes stopped, bag closed", file=sys.stderr)
+        return 130
+    except BessError as err:
+        print(f"bringup: {err}", file=sys.stderr)
+        return 1
+    finally:
+        rclpy.try_shutdown()
+    print(json.dumps(summary), flush=True)
+    ok = all(c == 0 for c in summary["exit_codes"].values())
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

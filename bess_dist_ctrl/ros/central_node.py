@@ -1,0 +1,109 @@
+"""The centralised controller as a managed ROS 2 node (``central_ctrl``): DDS in and out of
+:class:`bess_dist_ctrl.control.rounds.CentralRound`.
+
+Subscribes to ``grid/state`` (t, 0) and publishes one ``bess/node_<N>/setpoint`` (t, 1) per BESS,
+clipped by the inverter limits so nothing out of limits leaves; their convergence fields are 0
+(one-shot solve). Lifecycle as the zone controller's: configure creates, cleanup destroys,
+deactivate holds every BESS at P = Q = 0.
+
+Run: ``python -m bess_dist_ctrl.centralized --ros-args --params-file config/ros/centralized.yaml``.
+"""
+
+from __future__ import annotations
+
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from std_msgs.msg import Float64MultiArray
+
+from bess_dist_ctrl.control.rounds import CentralReport, CentralRound
+from bess_msgs_py import topics
+from bess_msgs_py.errors import ConfigError, MessageRejected
+from bess_msgs_py.messages import GridState
+from grid_sim_node.feeder import Feeder
+from grid_sim_node.ros.common import (
+    OK,
+    ROUND_QOS,
+    WARN,
+    DiagnosticsPublisher,
+    Entities,
+    activate_when_matched,
+    declare_common,
+    load_config,
+    run_node,
+)
+from grid_sim_node.rounds import Rejected, Send
+
+
+class CentralControllerNode(LifecycleNode):
+    """Managed centralised controller."""
+
+    def __init__(self) -> None:
+        super().__init__("central_ctrl")
+        declare_common(self)
+        self.entities = Entities(self)
+        self.round: CentralRound | None = None
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            cfg = load_config(self)
+        except ConfigError as err:
+            self.get_logger().error(str(err))
+            return TransitionCallbackReturn.FAILURE
+        self.round = CentralRound(cfg, Feeder(cfg.buses))
+        self.round.active = False
+        e = self.entities
+        self.pubs = {topics.setpoint(b): e.publisher(Float64MultiArray, topics.setpoint(b), ROUND_QOS)
+                     for b in cfg.bess.nodes}
+        self.diagnostics = DiagnosticsPublisher(self, e)
+        e.subscription(Float64MultiArray, topics.GRID_STATE, self._on_state, ROUND_QOS, raw=True)
+        self.valid_nodes, self.valid_bess = set(range(2, cfg.buses.n_nodes + 1)), set(cfg.bess.nodes)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Answer periods once the plant and the recorder are matched on every setpoint topic."""
+        result = activate_when_matched(self, dict.fromkeys(self.pubs.values(), 1))
+        if result == TransitionCallbackReturn.SUCCESS:
+            self._run(self.round.activate())
+        return result
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Hold every BESS at P = Q = 0 (always within the limits) and stop answering."""
+        self._run(self.round.deactivate(self.get_clock().now().nanoseconds * 1e-9))
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Destroy what configure created."""
+        self.entities.destroy()
+        self.round = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        return self.on_cleanup(state)
+
+    def _on_state(self, msg: bytes) -> None:
+        if self.round is None or not self.round.active:
+            return
+        try:
+            st = GridState.from_msg(msg, topics.GRID_STATE, self.valid_nodes, self.valid_bess)
+        except MessageRejected as err:
+            self.round.rejected += 1
+            self._run([Rejected(err.topic, err.reason)])
+            return
+        self._run(self.round.on_state(st))
+
+    def _run(self, actions: list) -> None:
+        for action in actions:
+            if isinstance(action, Send):
+                self.pubs[action.topic].publish(action.message.to_cdr())
+            elif isinstance(action, CentralReport):
+                level = WARN if action.elastic or action.clipped_units or action.rejected_messages else OK
+                self.diagnostics.publish(level, "period solved", {
+                    "period": action.period, "status": action.status, "elastic": action.elastic,
+                    "solve_ms": action.solve_ms, "clipped_units": action.clipped_units,
+                    "rejected_messages": action.rejected_messages})
+            elif isinstance(action, Rejected):
+                self.get_logger().warn(f"rejected: {action.topic}: {action.reason}")
+
+
+def main() -> int:
+    """Entry point of ``python -m bess_dist_ctrl.centralized``."""
+    return run_node(CentralControllerNode)

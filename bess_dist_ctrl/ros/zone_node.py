@@ -1,0 +1,172 @@
+"""One BESS zone controller as a managed ROS 2 node (``bess_ctrl_<N>``): DDS in and out of
+:class:`bess_dist_ctrl.control.rounds.ZoneRound`.
+
+Subscribes only to ``grid/zone_<N>/measurement`` and the neighbour zones' ``bess/node_<M>/multipliers``;
+publishes ``bess/node_<N>/multipliers``, ``bess/node_<N>/setpoint`` and ``diagnostics``. The node
+holds no protocol logic: it decodes messages into events for the machine (with the steady clock's
+time), turns a steady-clock timer into deadline events, and publishes the machine's actions.
+
+Lifecycle, as in the ros2 lifecycle demos: configure creates the machine and every publisher,
+subscription and timer; activate answers rounds once the plant, the neighbours and the recorders
+are matched; deactivate holds the BESS at a safe setpoint; cleanup destroys what configure created;
+shutdown does the same from any state.
+"""
+
+from __future__ import annotations
+
+import time
+
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from std_msgs.msg import Float64MultiArray
+
+from bess_dist_ctrl.control.inprocess import step_rule
+from bess_dist_ctrl.control.rounds import NeighboursMissing, ZoneLimits, ZonePeriodReport, ZoneRound
+from bess_msgs_py import topics
+from bess_msgs_py.errors import ConfigError, MessageRejected
+from bess_msgs_py.messages import Multipliers, ZoneMeasurement
+from grid_sim_node.choices import DISTRIBUTED, ZONE_MODES
+from grid_sim_node.feeder import Feeder
+from grid_sim_node.ros import timing
+from grid_sim_node.ros.common import (
+    OK,
+    ROUND_QOS,
+    WARN,
+    DiagnosticsPublisher,
+    Entities,
+    activate_when_matched,
+    choice_parameter,
+    declare_common,
+    integer_parameter,
+    load_config,
+    run_node,
+    seconds_parameter,
+)
+from grid_sim_node.rounds import Rejected, Send
+from grid_sim_node.zones import build_zone_models
+
+
+class ZoneControllerNode(LifecycleNode):
+    """Managed controller of one BESS zone."""
+
+    def __init__(self) -> None:
+        super().__init__("bess_ctrl")
+        declare_common(self)
+        self.declare_parameter("bess_node", 0)
+        self.declare_parameter("mode", DISTRIBUTED)
+        self.declare_parameter("neighbour_timeout_s", timing.NEIGHBOUR_TIMEOUT_S)
+        self.entities = Entities(self)
+        self.round: ZoneRound | None = None
+
+    # --- lifecycle ---------------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            cfg = load_config(self)
+            bess_node = integer_parameter(self, "bess_node")
+            if bess_node not in cfg.bess.nodes:
+                raise ConfigError("parameter", "bess_node", f"expected one of {list(cfg.bess.nodes)}, got {bess_node}")
+            mode = choice_parameter(self, "mode", ZONE_MODES)
+            timeout_s = seconds_parameter(self, "neighbour_timeout_s", positive=True)
+        except ConfigError as err:
+            self.get_logger().error(str(err))
+            return TransitionCallbackReturn.FAILURE
+        model = build_zone_models(cfg, Feeder(cfg.buses))[cfg.bess.nodes.index(bess_node)]
+        self.round = ZoneRound(model, step_rule(cfg, mode), ZoneLimits.from_config(model, cfg), cfg.bess.nodes,
+                               cfg.control.stop_rule, timeout_s, active=False)
+        e = self.entities
+        self.diagnostics = DiagnosticsPublisher(self, e)
+        self.pubs = {t: e.publisher(Float64MultiArray, t, ROUND_QOS)
+                     for t in (topics.multipliers(bess_node), topics.setpoint(bess_node))}
+        e.subscription(Float64MultiArray, topics.zone_measurement(bess_node), self._on_measurement, ROUND_QOS,
+                       raw=True)
+        for nb in self.round.neighbours:
+            e.subscription(Float64MultiArray, topics.multipliers(nb), lambda msg, nb=nb: self._on_multipliers(nb, msg),
+                           ROUND_QOS, raw=True)
+        e.timer(timing.NEIGHBOUR_CHECK_S, lambda: self._run(self.round.on_tick(time.monotonic())))
+        self.valid_nodes = set(range(1, cfg.buses.n_nodes + 1))
+        self.get_logger().info(f"configured: BESS {bess_node}, zone nodes {model.node_numbers}, "
+                               f"neighbours {self.round.neighbours}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Answer rounds once the plant, the neighbours and the recorder are matched on both topics."""
+        b = self.round.bess_node
+        result = activate_when_matched(self, {self.pubs[topics.multipliers(b)]: len(self.round.neighbours),
+                                              self.pubs[topics.setpoint(b)]: 1})
+        if result == TransitionCallbackReturn.SUCCESS:
+            self._run(self.round.activate())
+        return result
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Leave the BESS at a safe setpoint: P = Q = 0, clipped into the limits of the current period."""
+        actions = self.round.deactivate(self.get_clock().now().nanoseconds * 1e-9)
+        self._run(actions)
+        hold = actions[0].message
+        self.diagnostics.publish(WARN, "deactivated: holding safe setpoint",
+                                 {"p_setpoint_pu": hold.p_setpoint_pu, "q_setpoint_pu": hold.q_setpoint_pu})
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Destroy what configure created; a later configure starts from a cold agent."""
+        self.entities.destroy()
+        self.round = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self.round is not None and self.round.period >= 0:
+            self._period_diagnostics(self.round.period_report(), force=True)
+        return self.on_cleanup(state)
+
+    # --- DDS -> events -----------------------------------------------------------------------------
+    def _on_measurement(self, msg: bytes) -> None:
+        if self.round is None or not self.round.active:
+            return
+        try:
+            m = ZoneMeasurement.from_msg(msg, topics.zone_measurement(self.round.bess_node), self.valid_nodes)
+        except MessageRejected as err:
+            self._rejected(err)
+            return
+        self._run(self.round.on_measurement(m, time.monotonic()))
+
+    def _on_multipliers(self, neighbour: int, msg: bytes) -> None:
+        if self.round is None:
+            return
+        try:
+            mm = Multipliers.from_msg(msg, topics.multipliers(neighbour), self.valid_nodes)
+        except MessageRejected as err:
+            self._rejected(err)
+            return
+        self._run(self.round.on_multipliers(neighbour, mm, time.monotonic()))
+
+    def _rejected(self, err: MessageRejected) -> None:
+        self.round.rejected += 1
+        self._run([Rejected(err.topic, err.reason)])
+
+    # --- actions -> DDS ----------------------------------------------------------------------------
+    def _run(self, actions: list) -> None:
+        for action in actions:
+            if isinstance(action, Send):
+                self.pubs[action.topic].publish(action.message.to_cdr())
+            elif isinstance(action, ZonePeriodReport):
+                self._period_diagnostics(action)
+            elif isinstance(action, NeighboursMissing):
+                self.diagnostics.publish(WARN, "missing neighbour multipliers; using last known", {
+                    "period": action.period, "iteration": action.iteration, "missing": list(action.missing)})
+            elif isinstance(action, Rejected):
+                self.get_logger().warn(f"rejected: {action.topic}: {action.reason}")
+
+    def _period_diagnostics(self, r: ZonePeriodReport, force: bool = False) -> None:
+        level = OK if r.converged and not r.stats["missing_neighbour_events"] and not r.rejected_messages else WARN
+        self.diagnostics.publish(level, "period done", {
+            "period": r.period, "converged": r.converged, "max_voltage_change_pu": r.max_voltage_change_pu,
+            "primal_residual_pu": r.primal_residual_pu, "rejected_messages": r.rejected_messages, **r.stats},
+            force=force)
+
+    def close(self) -> None:
+        """Last diagnostics on process exit."""
+        if self.round is not None and self.round.period >= 0:
+            self._period_diagnostics(self.round.period_report(), force=True)
+
+
+def main() -> int:
+    """Entry point of ``python -m bess_dist_ctrl``."""
+    return run_node(ZoneControllerNode)

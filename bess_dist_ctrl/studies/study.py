@@ -1,0 +1,158 @@
+"""``python -m bess_dist_ctrl.study static|day --json``: the paper's studies in-process, no ROS.
+
+Prints one JSON object on stdout (progress goes to stderr). ``--plant distflow`` runs the studies
+on the nonlinear DistFlow plant; voltages and violations are then those of that plant.
+``--out DIR`` writes the per-period (day) or per-iteration (static) time series as CSV.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bess_dist_ctrl.control.inprocess import DayRun, PeriodOutcome, run_day, run_static
+from grid_sim_node.choices import PLANT_MODELS
+from grid_sim_node.config import ConfigError, SystemConfig, load_system
+from grid_sim_node.feeder import Feeder
+from grid_sim_node.powerflow import distflow
+from grid_sim_node.scenario import static_injections
+
+STATIC_MODES = {"no_control": "none", "centralized": "centralized", "distributed": "distributed",
+                "paper_exact": "paper_exact"}
+DAY_MODES = {"no_bess": "none", "centralized": "centralized", "distributed": "distributed"}
+
+
+def _violation_fraction(cfg: SystemConfig, voltage: np.ndarray, tol: float = 1e-9) -> float:
+    outside = (voltage > cfg.v_upper_pu + tol) | (voltage < cfg.v_lower_pu - tol)
+    return float(outside.mean())
+
+
+def _physical_loss(cfg: SystemConfig, feeder: Feeder, outcome: PeriodOutcome) -> float:
+    """Loss r(P^2+Q^2)/V^2 of the nonlinear DistFlow solution for the static case and these setpoints."""
+    p, q = static_injections(cfg)
+    idx = np.asarray(cfg.bess.nodes) - 2
+    p[idx] += outcome.p_pu
+    q[idx] += outcome.q_pu
+    return distflow(feeder, p, q, cfg.source_voltage_pu).loss_physical_pu
+
+
+def static_study(cfg: SystemConfig, plant_model: str, out: Path | None = None) -> dict[str, Any]:
+    """Run the four static scenarios and return the JSON-ready summary."""
+    feeder = Feeder(cfg.buses)
+    outcomes = {name: run_static(cfg, mode, plant_model) for name, mode in STATIC_MODES.items()}
+    central = outcomes["centralized"]
+    summary: dict[str, Any] = {"case": "static", "plant": plant_model}
+    for name, o in outcomes.items():
+        v = o.measurement.voltage_pu
+        entry: dict[str, Any] = {
+            "ploss_pu": o.loss_eq13_pu,
+            "ploss_physical_pu": _physical_loss(cfg, feeder, o),
+            "total_cost_pu": o.total_cost_pu,
+            "ratio": o.total_cost_pu / o.loss_eq13_pu,
+            "vmax_pu": float(v.max()),
+            "vmin_pu": float(v.min()),
+            "violation_fraction": _violation_fraction(cfg, v),
+        }
+        if name in ("distributed", "paper_exact"):
+            entry["iterations"] = o.iterations
+            entry["converged"] = o.converged
+            entry["max_setpoint_gap_pu"] = float(max(np.abs(o.p_pu - central.p_pu).max(),
+                                                     np.abs(o.q_pu - central.q_pu).max()))
+            entry["ploss_gap_vs_centralized"] = o.loss_eq13_pu / central.loss_eq13_pu - 1.0
+        if name == "centralized":
+            entry["solve_ms"] = o.solve_ms
+        summary[name] = entry
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        for name in ("distributed", "paper_exact"):
+            with open(out / f"static_{name}_iterations.csv", "w") as f:
+                f.write("iteration,v_max_pu,v_min_pu,loss_eq13_pu,max_voltage_change_pu,primal_residual_pu\n")
+                for r in outcomes[name].history:
+                    f.write(f"{r.iteration},{r.v_max_pu:.10g},{r.v_min_pu:.10g},{r.loss_eq13_pu:.10g},"
+                            f"{r.max_voltage_change_pu:.6g},{r.primal_residual_pu:.6g}\n")
+        with open(out / "static_node_voltages.csv", "w") as f:
+            f.write("node,ieee_bus," + ",".join(STATIC_MODES) + "\n")
+            for i, bus in enumerate(cfg.buses.ieee_bus):
+                row = ",".join(f"{outcomes[n].measurement.voltage_pu[i]:.10g}" for n in STATIC_MODES)
+                f.write(f"{i + 1},{bus},{row}\n")
+    return summary
+
+
+def _day_entry(cfg: SystemConfig, run: DayRun, tol: float = 1e-9) -> dict[str, Any]:
+    return {
+        "energy_loss_mwh": float(run.loss_eq13_pu.sum() * cfg.control.period_h * cfg.base_mva),
+        "energy_loss_physical_mwh": float(run.loss_physical_pu.sum() * cfg.control.period_h * cfg.base_mva),
+        "max_ploss_pu": float(run.loss_eq13_pu.max()),
+        "overvoltage_minutes": int((run.v_max_pu > cfg.v_upper_pu + tol).sum()),
+        "undervoltage_minutes": int((run.v_min_pu < cfg.v_lower_pu - tol).sum()),
+        "soc_min": float(run.soc.min()),
+        "soc_max": float(run.soc.max()),
+        "seconds": run.seconds,
+    }
+
+
+def day_study(cfg: SystemConfig, plant_model: str, out: Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """Run the 24-hour case for the three modes and return the JSON-ready summary."""
+    runs = {name: run_day(cfg, mode, plant_model, progress=progress) for name, mode in DAY_MODES.items()}
+    summary: dict[str, Any] = {"case": "day", "plant": plant_model, "periods": len(runs["no_bess"].v_max_pu)}
+    for name, run in runs.items():
+        summary[name] = _day_entry(cfg, run)
+    dist = runs["distributed"]
+    summary["distributed"].update({
+        "mean_iterations": float(dist.iterations.mean()),
+        "max_iterations": int(dist.iterations.max()),
+        "unconverged_periods": int((~dist.converged).sum()),
+        "max_soc_gap_vs_centralized": float(np.abs(dist.soc - runs["centralized"].soc).max()),
+    })
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        for name, run in runs.items():
+            _write_day_csv(cfg, run, out / f"day_{name}.csv")
+    return summary
+
+
+def _write_day_csv(cfg: SystemConfig, run: DayRun, path: Path) -> None:
+    nodes = cfg.bess.nodes
+    head = ["minute", "v_max_pu", "v_min_pu", "loss_eq13_pu", "loss_physical_pu", "regulation_cost_pu", "iterations"]
+    head += [f"p_setpoint_pu_{n}" for n in nodes] + [f"q_setpoint_pu_{n}" for n in nodes]
+    head += [f"soc_{n}" for n in nodes]
+    with open(path, "w") as f:
+        f.write(",".join(head) + "\n")
+        for t in range(len(run.v_max_pu)):
+            vals = [run.v_max_pu[t], run.v_min_pu[t], run.loss_eq13_pu[t], run.loss_physical_pu[t],
+                    run.regulation_cost_pu[t]]
+            row = [str(t)] + [f"{v:.10g}" for v in vals] + [str(run.iterations[t])]
+            row += [f"{v:.10g}" for v in run.p_pu[t]] + [f"{v:.10g}" for v in run.q_pu[t]]
+            row += [f"{v:.10g}" for v in run.soc[t + 1]]
+            f.write(",".join(row) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bess_dist_ctrl.study", description=__doc__.splitlines()[0])
+    parser.add_argument("case", choices=("static", "day"))
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object (the default)")
+    parser.add_argument("--plant", choices=PLANT_MODELS, default="lindistflow")
+    parser.add_argument("--config", type=Path, default=None, help="system.yaml to use (default: config/system.yaml)")
+    parser.add_argument("--out", type=Path, default=None, help="directory for CSV time series")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_system(args.config) if args.config else load_system()
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if args.case == "static":
+        summary = static_study(cfg, args.plant, args.out)
+    else:
+        summary = day_study(cfg, args.plant, args.out, progress=not args.quiet)
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

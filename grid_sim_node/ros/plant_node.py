@@ -1,0 +1,241 @@
+"""The plant as a managed ROS 2 node (``grid_sim``): DDS in and out of :class:`grid_sim_node.rounds.PlantRound`.
+
+The node holds no protocol logic: it decodes setpoints into events for the round machine and
+publishes the machine's actions (zone measurements, ``grid/state``, ``grid/bus_voltage``,
+``grid/period_summary``, ``sensor_msgs/BatteryState`` per BESS, ``/clock`` ticks, diagnostics).
+It is the sim-time master: period ``t`` is at ``t * period_s`` and iteration ``k``'s messages are
+stamped ``+k ms`` (:mod:`bess_msgs_py.protocol`); ``/clock`` ticks at each period's start and at
+the end of the case, not per iteration, because every tick wakes every node.
+
+Lifecycle, as in the ros2 lifecycle demos: configure creates the plant, the machine, every publisher,
+subscription and timer; activate starts the case once every round topic has its subscribers;
+deactivate pauses; cleanup destroys what configure created (configure may then run again); shutdown
+does the same from any state.
+"""
+
+from __future__ import annotations
+
+import time
+
+from builtin_interfaces.msg import Time as TimeMsg
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import BatteryState
+from std_msgs.msg import Float64MultiArray
+
+from bess_msgs_py import topics
+from bess_msgs_py.errors import ConfigError, MessageRejected
+from bess_msgs_py.messages import BatteryReading, Setpoint
+from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE, PLANT_MODELS, PLANT_MODES
+from grid_sim_node.feeder import Feeder
+from grid_sim_node.plant import Plant
+from grid_sim_node.ros import timing
+from grid_sim_node.ros.common import (
+    CLOCK_QOS,
+    OK,
+    ROUND_QOS,
+    WARN,
+    DiagnosticsPublisher,
+    Entities,
+    choice_parameter,
+    declare_common,
+    integer_parameter,
+    load_config,
+    run_node,
+)
+from grid_sim_node.rounds import CaseComplete, ClockTick, PeriodClosed, PlantRound, PlantRoundSettings, Rejected, Send
+from grid_sim_node.scenario import case_injections
+from grid_sim_node.zones import build_zone_models
+
+
+class GridSimNode(LifecycleNode):
+    """Managed plant node (``grid_sim``)."""
+
+    def __init__(self) -> None:
+        super().__init__("grid_sim")
+        declare_common(self)
+        self.declare_parameter("case", "static")
+        self.declare_parameter("mode", DISTRIBUTED)
+        self.declare_parameter("plant_model", "lindistflow")
+        self.declare_parameter("periods", 0)  # 0 = the whole case
+        self.entities = Entities(self)
+        self.round: PlantRound | None = None
+        self.active = False
+
+    # --- lifecycle ---------------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            cfg = load_config(self)
+            case = choice_parameter(self, "case", CASES)
+            mode = choice_parameter(self, "mode", PLANT_MODES)
+            model = choice_parameter(self, "plant_model", PLANT_MODELS)
+            periods = integer_parameter(self, "periods")
+            full = cfg.case_periods(case)
+            if periods > full:
+                raise ConfigError("parameter", "periods", f"expected 0..{full} for case {case}, got {periods}")
+        except ConfigError as err:
+            self.get_logger().error(str(err))
+            return TransitionCallbackReturn.FAILURE
+        self.cfg, self.case, self.mode = cfg, case, mode
+        self.n_periods = periods or full
+        feeder = Feeder(cfg.buses)
+        soc0 = cfg.static.soc_initial if case == "static" else cfg.day_soc_initial
+        settings = PlantRoundSettings.from_config(cfg, mode, self.n_periods)
+        self.round = PlantRound(Plant(cfg, feeder, model, soc0), settings, lambda t: case_injections(cfg, case, t))
+        self.neighbour_count = {m.bess_node: len(m.neighbour_zones) for m in build_zone_models(cfg, feeder)}
+        e = self.entities
+        self.diagnostics = DiagnosticsPublisher(self, e)
+        self.clock_pub = e.publisher(ClockMsg, topics.CLOCK, CLOCK_QOS)
+        self.pubs = {t: e.publisher(Float64MultiArray, t, ROUND_QOS)
+                     for t in (topics.BUS_VOLTAGE, topics.PERIOD_SUMMARY, topics.GRID_STATE)}
+        for b in cfg.bess.nodes:
+            for topic, msgtype in ((topics.zone_measurement(b), Float64MultiArray),
+                                   (topics.battery_state(b), BatteryState)):
+                self.pubs[topic] = e.publisher(msgtype, topic, ROUND_QOS)
+            e.subscription(Float64MultiArray, topics.setpoint(b), lambda msg, b=b: self._on_setpoint(b, msg),
+                           ROUND_QOS, raw=True)
+        self._start_timer = None
+        self._pace_timer = None
+        self._ready_since: float | None = None
+        self.get_logger().info(f"configured: case={case} mode={mode} plant={model} periods={self.n_periods}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = True
+        if self.round is not None and self.round.period < 0 and self._start_timer is None:
+            self._start_timer = self.entities.timer(timing.START_CHECK_S, self._try_start)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Destroy what configure created; a later configure starts a new case."""
+        self.entities.destroy()
+        self.round = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        return self.on_cleanup(state)
+
+    # --- the case ----------------------------------------------------------------------------------
+    def _round_topics_ready(self) -> bool:
+        """Every round topic has all its subscribers (controllers + recorders): they are volatile, so a
+        message published before its subscriber matched is lost to it."""
+        rec = int(self.get_parameter("expected_recorders").value)
+        controllers = {DISTRIBUTED: 1, CENTRALIZED: 1, NONE: 0}[self.mode]
+        needs = {topics.BUS_VOLTAGE: rec, topics.PERIOD_SUMMARY: rec,
+                 topics.GRID_STATE: rec + int(self.mode == CENTRALIZED)}
+        for b in self.cfg.bess.nodes:
+            needs[topics.zone_measurement(b)] = rec + int(self.mode == DISTRIBUTED)
+            needs[topics.battery_state(b)] = rec
+        if not all(self.pubs[t].get_subscription_count() >= n for t, n in needs.items()):
+            return False
+        for b in self.cfg.bess.nodes if controllers else ():
+            sp = self.resolve_topic_name(topics.setpoint(b))
+            if self.count_publishers(sp) < 1 or self.count_subscribers(sp) < 1 + rec:
+                return False
+            mult = self.resolve_topic_name(topics.multipliers(b))
+            if self.mode == DISTRIBUTED and self.count_subscribers(mult) < self.neighbour_count[b] + rec:
+                return False
+        return True
+
+    def _try_start(self) -> None:
+        """Period 0 once every round topic is ready and discovery has settled for ``START_SETTLE_S``."""
+        if not self.active:
+            return
+        if not self._round_topics_ready():
+            self._ready_since = None
+            return
+        now = time.monotonic()
+        self._ready_since = self._ready_since or now
+        if now - self._ready_since < timing.START_SETTLE_S:
+            return
+        self._start_timer.cancel()
+        self.wall_start = time.perf_counter()
+        if self.mode == NONE:  # a timer paces periods: a loop in one callback would outrun the recorder
+            self._pace_timer = self.entities.timer(timing.UNCONTROLLED_PACE_S, self._next_period)
+        else:
+            self._next_period()
+
+    def _next_period(self) -> None:
+        if self.active and self.round is not None and not self.round.done and not self.round.open:
+            self._run(self.round.begin_period())
+
+    def _on_setpoint(self, bess_node: int, msg: bytes) -> None:
+        if self.round is None:
+            return
+        topic = topics.setpoint(bess_node)
+        try:
+            sp = Setpoint.from_msg(msg, topic)
+        except MessageRejected as err:
+            self.round.rejected += 1
+            self._run([Rejected(err.topic, err.reason)])
+            return
+        if self.active or sp.iteration == 0:  # a hold is taken at any time after configure
+            self._run(self.round.on_setpoint(bess_node, sp))
+
+    # --- actions -> DDS ----------------------------------------------------------------------------
+    def _run(self, actions: list) -> None:
+        for action in actions:
+            if isinstance(action, Send):
+                msg = action.message
+                if isinstance(msg, BatteryReading):
+                    self.pubs[action.topic].publish(_battery_state(msg))
+                else:
+                    self.pubs[action.topic].publish(msg.to_cdr())
+            elif isinstance(action, ClockTick):
+                clock = ClockMsg()
+                clock.clock = _time_msg(action.stamp_s)
+                self.clock_pub.publish(clock)
+            elif isinstance(action, PeriodClosed):
+                self._period_diagnostics(action)
+                if not action.last and self.mode != NONE:  # mode none is paced by its timer
+                    self._next_period()
+            elif isinstance(action, CaseComplete):
+                self._case_complete(action)
+            elif isinstance(action, Rejected):
+                self.get_logger().warn(f"rejected: {action.topic}: {action.reason}")
+
+    def _period_diagnostics(self, c: PeriodClosed) -> None:
+        v = c.measurement.voltage_pu
+        level = OK if c.converged and not c.voltage_violations and not c.rejected_messages else WARN
+        self.diagnostics.publish(level, "period done", {
+            "period": c.period, "iterations": c.iterations, "converged": c.converged,
+            "voltage_violations": c.voltage_violations, "v_max_pu": float(v.max()), "v_min_pu": float(v.min()),
+            "plant_clipped_units": c.plant_clipped_units, "rejected_messages": c.rejected_messages,
+            "held_units": list(c.held_units)}, force=c.last)
+
+    def _case_complete(self, c: CaseComplete) -> None:
+        if self._pace_timer is not None:
+            self._pace_timer.cancel()
+        seconds = time.perf_counter() - self.wall_start
+        self.diagnostics.publish(OK, "case complete", {"periods": c.periods, "total_iterations": c.total_iterations,
+                                                       "seconds": seconds}, force=True)
+        self.get_logger().info(f"case complete: {c.periods} periods in {seconds:.3f} s")
+
+
+def _time_msg(stamp_s: float) -> TimeMsg:
+    """builtin_interfaces/Time of a sim time in seconds."""
+    ns = round(stamp_s * 1e9)
+    return TimeMsg(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def _battery_state(r: BatteryReading) -> BatteryState:
+    """sensor_msgs/BatteryState of a reading (percentage = SoC as 0..1; power is in the setpoint arrays)."""
+    bat = BatteryState()
+    bat.header.stamp = _time_msg(r.stamp_s)
+    bat.header.frame_id = f"bess_{r.bess_node}"
+    bat.percentage = r.soc
+    bat.present = True
+    bat.power_supply_status = (BatteryState.POWER_SUPPLY_STATUS_DISCHARGING if r.p_applied_pu > 0
+                               else BatteryState.POWER_SUPPLY_STATUS_CHARGING)
+    bat.location = f"node {r.bess_node}"
+    return bat
+
+
+def main() -> int:
+    """Entry point of ``python -m grid_sim_node``."""
+    return run_node(GridSimNode)
