@@ -17,10 +17,11 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-57} $(BIN)/python -m bess_dist_ctrl.demo
+	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-57} $(BIN)/python -m bess_dist_ctrl.studies.demo
 
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)

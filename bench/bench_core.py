@@ -20,7 +20,7 @@ from bess_dist_ctrl.control.inprocess import ModeRunner
 from bess_dist_ctrl.control.problem import period_problem
 from grid_sim_node.config import BessSpec, SystemConfig, load_system
 from grid_sim_node.feeder import Feeder, synthetic_buses
-from grid_sim_node.numbering import node_numbers
+from grid_sim_node.numbering import node_number, node_numbers
 from grid_sim_node.scenario import injections, static_injections
 
 
@@ -55,7 +55,7 @@ def synthetic(cfg: SystemConfig, n: int, iterations: int, zone_size: int = 25) -
         else:
             owner[k] = len(sizes)
             sizes.append(1)
-            bess.append(k + 2)
+            bess.append(node_number(k))
     z = len(sizes)
     spec = BessSpec(nodes=tuple(bess), p_max_pu=np.full(z, 0.05), s_max_pu=np.full(z, np.hypot(0.05, 0.03)),
                     energy_capacity_puh=np.ones(z), soc_min=np.full(z, 0.1), soc_max=np.ones(z))

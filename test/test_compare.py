@@ -73,8 +73,8 @@ def test_day_table_matches_in_process_study(compared, cfg, mode):
     assert row["case"] == "day"
     assert float(row["energy_lost_mwh"]) == pytest.approx(study.loss_eq13_pu.sum() * cfg.base_mva / 60.0, abs=1e-9)
     assert float(row["peak_loss_pu"]) == pytest.approx(study.loss_eq13_pu.max(), abs=1e-9)
-    assert int(row["minutes_above_upper"]) == int((study.v_max_pu > 1.05).sum())
-    assert int(row["minutes_below_lower"]) == int((study.v_min_pu < 0.95).sum())
+    assert float(row["minutes_above_upper"]) == float((study.v_max_pu > 1.05).sum())  # 1-minute periods
+    assert float(row["minutes_below_lower"]) == float((study.v_min_pu < 0.95).sum())
     assert float(row["soc_min"]) == pytest.approx(study.soc[1:].min(), abs=1e-9)
     assert float(row["soc_max"]) == pytest.approx(study.soc[1:].max(), abs=1e-9)
     assert float(row["iterations_mean"]) == pytest.approx(study.iterations.mean(), abs=1e-9)

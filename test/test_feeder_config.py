@@ -77,6 +77,9 @@ def _edit(path: Path, edit) -> None:
     (lambda t: (t["zones"].__setitem__(9, [4, 6, 9]), t["zones"][25].extend([5, 7, 8])), "zones.9"),
     (lambda t: t["voltage_limits_pu"].__setitem__("lower", 1.1), "voltage_limits_pu"),
     (lambda t: t["control"].__setitem__("momentum_across_periods", "yes"), "control.momentum_across_periods"),
+    (lambda t: t["control"].__setitem__("period_s", 7.0), "control.period_s"),    # does not divide a minute
+    (lambda t: t["control"].__setitem__("period_s", 90.0), "control.period_s"),   # not whole minutes
+    (lambda t: t["control"].__setitem__("period_s", 420.0), "control.period_s"),  # 7 min do not tile a day
 ])
 def test_bad_config_is_refused_naming_the_field(tmp_path, edit, field):
     path = _copy_config(tmp_path)
@@ -122,3 +125,30 @@ def test_zone_partition_is_the_derived_voronoi_partition():
     done = subprocess.run([sys.executable, str(CONFIG_DIR / "tools" / "derive_zones.py"), "--check"],
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
+
+
+@pytest.mark.parametrize("period_s", [120.0, 30.0])
+def test_control_period_is_honoured_profiles_resampled_and_a_day_has_its_periods(tmp_path, cfg, period_s):
+    """control.period_s = 120 makes a day of 720 two-minute periods (profiles averaged); 30 s, 2880 held ones."""
+    from bess_dist_ctrl.control.inprocess import run_day
+    from bess_msgs_py.protocol import stamp_s
+
+    path = _copy_config(tmp_path)
+    _edit(path, lambda t: t["control"].__setitem__("period_s", period_s))
+    other = load_system(path)
+    per_day = round(86400 / period_s)
+    assert other.periods_per_day == other.case_periods("day") == per_day
+    assert other.control.period_h == pytest.approx(period_s / 3600)
+    assert other.pv_fraction.shape == other.load_fraction.shape == (per_day,)
+    if period_s > 60:
+        np.testing.assert_allclose(other.pv_fraction, cfg.pv_fraction.reshape(-1, 2).mean(axis=1))
+    else:
+        np.testing.assert_array_equal(other.pv_fraction[::2], cfg.pv_fraction)
+        np.testing.assert_array_equal(other.pv_fraction[1::2], cfg.pv_fraction)
+    assert stamp_s(3, 0, other.control.period_s) == 3 * period_s
+    noon = per_day // 2
+    run = run_day(other, "centralized", periods=noon + 3)
+    assert run.p_pu.shape[0] == noon + 3
+    # energy moves period_h per period: the SoC step of one period scales with its length
+    step = np.abs(np.diff(run.soc, axis=0))[noon:].max()
+    assert step <= cfg.bess.p_max_pu[0] * other.control.period_h / cfg.bess.energy_capacity_puh[0] + 1e-12

@@ -19,6 +19,7 @@ import numpy as np
 from bess_dist_ctrl.analysis import figures, report
 from bess_dist_ctrl.analysis.bags import BUS_VOLTAGE, SUMMARY, BagError, RunData, read_run
 from grid_sim_node.config import DEFAULT_SYSTEM_FILE, ConfigError, SystemConfig, load_system
+from grid_sim_node.limits import over_voltage, under_voltage
 
 COLUMNS = ("run", "case", "mode", "ploss_pu", "total_loss_pu", "ratio_total_over_ploss", "energy_lost_mwh",
            "peak_loss_pu", "minutes_above_upper", "minutes_below_lower", "soc_min", "soc_max",
@@ -38,10 +39,11 @@ def table_row(run: RunData, cfg: SystemConfig) -> dict[str, float | int | str]:
                    ratio_total_over_ploss=total / loss if loss else "")
     else:
         period_h = cfg.control.period_h
+        minutes_per_period = cfg.control.period_s / 60.0
         row.update(case="day", energy_lost_mwh=float(np.sum(s.loss_eq13_pu)) * cfg.base_mva * period_h,
                    peak_loss_pu=float(np.max(s.loss_eq13_pu)),
-                   minutes_above_upper=int(np.sum(s.v_max_pu > cfg.v_upper_pu)),
-                   minutes_below_lower=int(np.sum(s.v_min_pu < cfg.v_lower_pu)))
+                   minutes_above_upper=float(np.sum(over_voltage(s.v_max_pu, cfg.v_upper_pu)) * minutes_per_period),
+                   minutes_below_lower=float(np.sum(under_voltage(s.v_min_pu, cfg.v_lower_pu)) * minutes_per_period))
     row.update(soc_min=float(np.min(s.soc)), soc_max=float(np.max(s.soc)),
                iterations_mean=float(np.mean(s.iterations)), iterations_max=int(np.max(s.iterations)))
     return row

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from grid_sim_node.battery import power_bounds
+from grid_sim_node.numbering import node_number
 from grid_sim_node.zones import ZoneModel
 
 PAPER_EXACT = "paper_exact"
@@ -325,9 +326,9 @@ class ZoneAgent:
             col = self._packet_columns.get((key, i))
             if col is None:
                 try:
-                    col = list(numbers).index(int(node) + 2)
+                    col = list(numbers).index(node_number(node))
                 except ValueError:
-                    raise KeyError(f"packet of zone {int(zone)} lacks node {int(node) + 2}") from None
+                    raise KeyError(f"packet of zone {int(zone)} lacks node {node_number(node)}") from None
                 self._packet_columns[(key, i)] = col
             remote[:, i] = values[:, col]
         return remote

@@ -107,22 +107,29 @@ class ModeRunner:
                                 injections or self._given_injections)
         self.zones = zone_rounds(cfg, feeder, mode) if mode in ZONE_MODES else []
         self.central = CentralRound(cfg, feeder) if mode == CENTRALIZED else None
-        self._routes: dict[str, list[Callable[[object], list]]] = {}
+        self._routes: dict[str, list[Callable[[object, float], list]]] = {}
         self._setpoint_owner = {topics.setpoint(b): b for b in cfg.bess.nodes}
         for b in cfg.bess.nodes:
-            self._routes[topics.setpoint(b)] = [lambda sp, b=b: self.round.on_setpoint(b, sp)]
+            self._routes[topics.setpoint(b)] = [lambda sp, now, b=b: self.round.on_setpoint(b, sp)]
         for zr in self.zones:
-            self._routes[topics.zone_measurement(zr.bess_node)] = [lambda m, zr=zr: zr.on_measurement(m, 0.0)]
+            self._routes[topics.zone_measurement(zr.bess_node)] = [zr.on_measurement]
             for nb in zr.neighbours:
                 self._routes.setdefault(topics.multipliers(nb), []).append(
-                    lambda mm, zr=zr, nb=nb: zr.on_multipliers(nb, mm, 0.0))
+                    lambda mm, now, zr=zr, nb=nb: zr.on_multipliers(nb, mm, now))
         if self.central is not None:
-            self._routes[topics.GRID_STATE] = [self.central.on_state]
+            self._routes[topics.GRID_STATE] = [lambda st, now: self.central.on_state(st)]
 
     def _given_injections(self, period: int) -> tuple[np.ndarray, np.ndarray]:
         if self._next is None:
             raise ProtocolError("ModeRunner: run_period() needs the period's injections")
         return self._next
+
+    def deliver(self, send: Send, now_s: float = 0.0) -> list:
+        """Hand one message to every machine subscribed to its topic; return what they answer."""
+        out: list = []
+        for handler in self._routes.get(send.topic, ()):
+            out += handler(send.message, now_s)
+        return out
 
     def run_period(self, p_base: np.ndarray | None = None, q_base: np.ndarray | None = None,
                    record: bool = False) -> PeriodOutcome:
@@ -143,8 +150,7 @@ class ModeRunner:
                         setpoints.setdefault(action.message.iteration, {})[bess] = action.message
                     elif isinstance(action.message, BusVoltage):
                         voltages[action.message.iteration] = action.message
-                for handler in self._routes.get(action.topic, ()):
-                    queue.extend(handler(action.message))
+                queue.extend(self.deliver(action))
             elif isinstance(action, PeriodClosed):
                 closed = action
             elif isinstance(action, CentralReport):

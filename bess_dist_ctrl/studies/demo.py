@@ -36,7 +36,7 @@ def main() -> int:
     (out / "day_summary.json").write_text(json.dumps(day, indent=2))
     for name in ("no_bess", "centralized", "distributed"):
         e = day[name]
-        print(f"  {name:>12}: {e['energy_loss_mwh']:.4f} MWh lost, {e['overvoltage_minutes']} min > 1.05 p.u., "
+        print(f"  {name:>12}: {e['energy_loss_mwh']:.4f} MWh lost, {e['overvoltage_minutes']:g} min > 1.05 p.u., "
               f"SoC {e['soc_min']:.2f}..{e['soc_max']:.2f}")
     bags = []
     logs = out / "logs"

@@ -19,6 +19,8 @@ from bess_dist_ctrl.control.inprocess import DayRun, PeriodOutcome, run_day, run
 from grid_sim_node.choices import PLANT_MODELS
 from grid_sim_node.config import ConfigError, SystemConfig, load_system
 from grid_sim_node.feeder import Feeder
+from grid_sim_node.limits import outside_band, over_voltage, under_voltage
+from grid_sim_node.numbering import reduced_index
 from grid_sim_node.powerflow import distflow
 from grid_sim_node.scenario import static_injections
 
@@ -27,15 +29,14 @@ STATIC_MODES = {"no_control": "none", "centralized": "centralized", "distributed
 DAY_MODES = {"no_bess": "none", "centralized": "centralized", "distributed": "distributed"}
 
 
-def _violation_fraction(cfg: SystemConfig, voltage: np.ndarray, tol: float = 1e-9) -> float:
-    outside = (voltage > cfg.v_upper_pu + tol) | (voltage < cfg.v_lower_pu - tol)
-    return float(outside.mean())
+def _violation_fraction(cfg: SystemConfig, voltage: np.ndarray) -> float:
+    return float(outside_band(voltage, cfg.v_lower_pu, cfg.v_upper_pu).mean())
 
 
 def _physical_loss(cfg: SystemConfig, feeder: Feeder, outcome: PeriodOutcome) -> float:
     """Loss r(P^2+Q^2)/V^2 of the nonlinear DistFlow solution for the static case and these setpoints."""
     p, q = static_injections(cfg)
-    idx = np.asarray(cfg.bess.nodes) - 2
+    idx = reduced_index(cfg.bess.nodes)
     p[idx] += outcome.p_pu
     q[idx] += outcome.q_pu
     return distflow(feeder, p, q, cfg.source_voltage_pu).loss_physical_pu
@@ -83,13 +84,14 @@ def static_study(cfg: SystemConfig, plant_model: str, out: Path | None = None) -
     return summary
 
 
-def _day_entry(cfg: SystemConfig, run: DayRun, tol: float = 1e-9) -> dict[str, Any]:
+def _day_entry(cfg: SystemConfig, run: DayRun) -> dict[str, Any]:
+    minutes_per_period = cfg.control.period_s / 60.0
     return {
         "energy_loss_mwh": float(run.loss_eq13_pu.sum() * cfg.control.period_h * cfg.base_mva),
         "energy_loss_physical_mwh": float(run.loss_physical_pu.sum() * cfg.control.period_h * cfg.base_mva),
         "max_ploss_pu": float(run.loss_eq13_pu.max()),
-        "overvoltage_minutes": int((run.v_max_pu > cfg.v_upper_pu + tol).sum()),
-        "undervoltage_minutes": int((run.v_min_pu < cfg.v_lower_pu - tol).sum()),
+        "overvoltage_minutes": float(over_voltage(run.v_max_pu, cfg.v_upper_pu).sum() * minutes_per_period),
+        "undervoltage_minutes": float(under_voltage(run.v_min_pu, cfg.v_lower_pu).sum() * minutes_per_period),
         "soc_min": float(run.soc.min()),
         "soc_max": float(run.soc.max()),
         "seconds": run.seconds,
