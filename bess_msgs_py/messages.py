@@ -314,22 +314,25 @@ class PeriodSummary(_Labelled):
     p_applied_pu: np.ndarray
     q_applied_pu: np.ndarray
     soc: np.ndarray
+    bess_mode: np.ndarray  # per BESS: protocol.OPTIMISED, FALLBACK or HELD (what drove it this period)
 
     def _blocks(self) -> list:
         return [self.iterations, self.loss_eq13_pu, self.loss_physical_pu, self.regulation_cost_pu,
                 self.v_max_pu, self.v_min_pu, self.bess_nodes, self.p_applied_pu, self.q_applied_pu,
-                self.soc]
+                self.soc, self.bess_mode]
 
     @classmethod
     def from_msg(cls, msg, topic: str, valid_bess: set[int] | None = None) -> PeriodSummary:
         d = decode("grid/period_summary", msg, topic)
         b = d.blocks
         bess = _nodes(b["bess_nodes"], topic, valid_bess, "BESS node")
-        _same_size(topic, len(bess), p_applied_pu=b["p_applied_pu"], q_applied_pu=b["q_applied_pu"], soc=b["soc"])
+        _same_size(topic, len(bess), p_applied_pu=b["p_applied_pu"], q_applied_pu=b["q_applied_pu"], soc=b["soc"],
+                   bess_mode=b["bess_mode"])
         s = {k: float(b[k][0]) for k in ("iterations", "loss_eq13_pu", "loss_physical_pu", "regulation_cost_pu",
                                          "v_max_pu", "v_min_pu")}
         return cls(d.period, d.iteration, d.stamp_s, int(s.pop("iterations")), **s, bess_nodes=bess,
-                   p_applied_pu=b["p_applied_pu"].copy(), q_applied_pu=b["q_applied_pu"].copy(), soc=b["soc"].copy())
+                   p_applied_pu=b["p_applied_pu"].copy(), q_applied_pu=b["q_applied_pu"].copy(), soc=b["soc"].copy(),
+                   bess_mode=b["bess_mode"].astype(int))
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,12 @@ HOLD_ITERATION = 0  # a setpoint keyed (t, 0) holds the BESS: its controller has
 ITERATION_STAMP_S = 1e-3  # sim time between the stamps of two iterations of one period, s
 CLOSE_STAMP_S = ITERATION_STAMP_S / 2  # end-of-period messages: half an iteration after the last one, s
 
+# what drove a BESS in a period (``bess_mode`` of grid/period_summary)
+OPTIMISED = 0  # its controller's setpoints, every round
+FALLBACK = 1  # its controller missed a round deadline: the inverter's own volt-var, P = 0
+HELD = 2  # its controller stepped out (deactivated) and left a hold
+BESS_MODES = {OPTIMISED: "optimised", FALLBACK: "fallback", HELD: "held"}
+
 
 @dataclass(frozen=True)
 class StopRule:

@@ -52,6 +52,19 @@ control:
   paper_step_mu: 1.0e-4
   paper_step_kappa: 1.0e-4
 
+  dual_bound_factor: 10.0             # the dual iterate is kept in a box of this many times the problem's
+                                      # multiplier scale (docs/rounds.md); packets beyond it are rejected
+  divergence_residual_pu: 1.0         # a zone whose primal residual exceeds this (a BESS rating is 0.2) has been
+                                      # knocked out of convergence: it halves its steps for the rest of the period
+
+fallback:                             # what an inverter does on its own when its controller is lost
+  # IEEE 1547-2018 volt-var, Category B default curve: Q (fraction of the apparent-power rating,
+  # injection positive) against the BESS's own node voltage; P is held at 0 (within the SoC limits)
+  volt_var:
+    v_ref_pu: 1.0
+    v_pu: [0.92, 0.98, 1.02, 1.08]    # V1..V4
+    q_fraction: [0.44, 0.0, 0.0, -0.44]  # Q1..Q4
+
 profiles:
   file: profiles_1min.csv             # made by config/tools/make_profiles.py
 

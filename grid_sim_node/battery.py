@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grid_sim_node.config import BessSpec
+from grid_sim_node.config import BessSpec, VoltVarCurve
 
 
 @dataclass(frozen=True)
@@ -77,3 +77,15 @@ def regulation_cost_pu(k_weight: float, energy_gap_puh: np.ndarray, period_h: fl
     """
     w = np.asarray(energy_gap_puh) + period_h * np.asarray(p_pu)
     return float(k_weight * w @ r_bb @ w)
+
+
+def fallback_setpoints(spec: BessSpec, energy_puh: np.ndarray, voltage_pu: np.ndarray, curve: VoltVarCurve,
+                       period_h: float) -> LimitedSetpoints:
+    """What an inverter does without a controller: autonomous volt-var from its own node voltage.
+
+    ``Q = curve(V) * S_rating`` (IEEE 1547-2018 volt-var, injection positive), ``P`` held at 0; both
+    through the inverter limits (a battery outside its SoC range is sent back inside, as
+    :func:`power_bounds` says).
+    """
+    q = curve.q_fraction_at(np.asarray(voltage_pu, dtype=float)) * spec.s_max_pu
+    return limit_setpoints(spec, energy_puh, np.zeros_like(q), q, period_h)

@@ -86,6 +86,8 @@ class ControlSettings:
     paper_step_eta: float
     paper_step_mu: float
     paper_step_kappa: float
+    dual_bound_factor: float
+    divergence_residual_pu: float
 
     @property
     def period_h(self) -> float:
@@ -101,6 +103,18 @@ class ControlSettings:
     def stop_rule(self) -> StopRule:
         """When a period's iteration ends (the one copy of the rule, :class:`StopRule`)."""
         return StopRule(self.stop_voltage_change_pu, self.stop_primal_residual_pu, self.max_iterations)
+
+
+@dataclass(frozen=True)
+class VoltVarCurve:
+    """Piecewise-linear Q(V) through four points, constant outside them (IEEE 1547-2018 volt-var)."""
+
+    v_pu: tuple[float, float, float, float]  # V1 < V2 <= V3 < V4
+    q_fraction: tuple[float, float, float, float]  # Q at V1..V4, fraction of the apparent-power rating
+
+    def q_fraction_at(self, voltage_pu: np.ndarray | float) -> np.ndarray:
+        """Q (fraction of the apparent-power rating, injection positive) at each voltage."""
+        return np.interp(voltage_pu, self.v_pu, self.q_fraction)
 
 
 @dataclass(frozen=True)
@@ -124,6 +138,7 @@ class SystemConfig:
     load_fraction: np.ndarray  # (periods_per_day,) load per control period, fraction of peak
     static: StaticCase
     day_soc_initial: float
+    fallback_volt_var: VoltVarCurve
 
     @property
     def periods_per_day(self) -> int:
@@ -243,6 +258,24 @@ def _load_profiles(file: Path) -> tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
+def _volt_var(tree: Mapping[str, Any], file: Path) -> VoltVarCurve:
+    base = "fallback.volt_var."
+    v_ref = _number(tree, base + "v_ref_pu", file, low=0.95, high=1.05)
+    points = []
+    for key in ("v_pu", "q_fraction"):
+        value = _get(tree, base + key, file)
+        if (not isinstance(value, Sequence) or isinstance(value, str) or len(value) != 4
+                or any(isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) for x in value)):
+            raise ConfigError(file, base + key, f"expected a list of four finite numbers, got {value!r}")
+        points.append(tuple(float(x) for x in value))
+    v, q = points
+    if not (v[0] < v[1] <= v[2] < v[3]) or not v[1] <= v_ref <= v[2]:
+        raise ConfigError(file, base + "v_pu", f"expected V1 < V2 <= v_ref <= V3 < V4, got {list(v)}, v_ref {v_ref}")
+    if any(abs(x) > 1.0 for x in q):
+        raise ConfigError(file, base + "q_fraction", f"expected fractions of the rating in [-1, 1], got {list(q)}")
+    return VoltVarCurve(v, q)
+
+
 def resample_profile(per_minute: np.ndarray, period_s: float) -> np.ndarray:
     """A 1-minute profile (one value per minute of the day) at control periods of ``period_s``.
 
@@ -351,6 +384,8 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
         paper_step_eta=_number(tree, c + "paper_step_eta", file, positive=True),
         paper_step_mu=_number(tree, c + "paper_step_mu", file, positive=True),
         paper_step_kappa=_number(tree, c + "paper_step_kappa", file, positive=True),
+        dual_bound_factor=_number(tree, c + "dual_bound_factor", file, low=1.0),
+        divergence_residual_pu=_number(tree, c + "divergence_residual_pu", file, positive=True),
     )
     static = StaticCase(
         minute=int(_number(tree, "cases.static.minute", file, low=0, high=MINUTES_PER_DAY - 1)),
@@ -376,4 +411,5 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
         load_fraction=resample_profile(load_fraction, control.period_s),
         static=static,
         day_soc_initial=_number(tree, "cases.day.soc_initial", file, low=soc_min, high=soc_max),
+        fallback_volt_var=_volt_var(tree, file),
     )

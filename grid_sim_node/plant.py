@@ -7,7 +7,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from bess_msgs_py.errors import ConfigError
-from grid_sim_node.battery import LimitedSetpoints, advance_energy, limit_setpoints, regulation_cost_pu
+from grid_sim_node.battery import (
+    LimitedSetpoints,
+    advance_energy,
+    fallback_setpoints,
+    limit_setpoints,
+    regulation_cost_pu,
+)
 from grid_sim_node.choices import PLANT_MODELS
 from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
@@ -60,6 +66,21 @@ class Plant:
         np.add.at(p, self.bess_index, applied.p_pu)
         np.add.at(q, self.bess_index, applied.q_pu)
         return PlantMeasurement(self._solve(self.feeder, p, q, self.cfg.source_voltage_pu), applied)
+
+    def fallback(self, voltage_pu: np.ndarray) -> LimitedSetpoints:
+        """Every inverter's autonomous volt-var setpoint for the node voltages ``voltage_pu`` (all nodes)."""
+        return fallback_setpoints(self.cfg.bess, self.energy_puh, voltage_pu[self.bess_index + 1],
+                                  self.cfg.fallback_volt_var, self.cfg.control.period_h)
+
+    def safe(self) -> LimitedSetpoints:
+        """P = Q = 0 through the limits: the setpoint a controller that steps out leaves (a hold)."""
+        zeros = np.zeros(len(self.bess_index))
+        return limit_setpoints(self.cfg.bess, self.energy_puh, zeros, zeros, self.cfg.control.period_h)
+
+    def within_ratings(self, p_pu: float, q_pu: float, unit: int) -> bool:
+        """True if a setpoint is within the converter ratings of BESS ``unit`` (|P| <= P_max, |Q| <= S_max)."""
+        spec, tol = self.cfg.bess, 1e-9
+        return abs(p_pu) <= spec.p_max_pu[unit] + tol and abs(q_pu) <= spec.s_max_pu[unit] + tol
 
     def regulation_cost_pu(self, p_applied_pu: np.ndarray) -> float:
         """Eq. (23) for the current period (BESS energies at its start) and the applied active power."""

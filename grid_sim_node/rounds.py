@@ -16,12 +16,19 @@ Per period ``t`` in mode
 - ``centralized``: send ``grid/state (t, 0)``, wait for every setpoint ``(t, 1)``, apply, close;
 - ``none``: apply zero setpoints and close.
 
-A hold (a setpoint keyed ``(t, 0)``) leaves its BESS at that setpoint and counts its controller as
-converged until it sends a regular setpoint again.
+Faults: every round has a deadline (``round_deadline_s`` on the steady clock, passed in as ``now_s``
+of the events). At the deadline the round closes with what it has: a BESS whose setpoint is missing
+goes to *fallback*, the inverter's own volt-var (IEEE 1547-2018) from its node voltage with P = 0,
+and is not waited for again until its controller speaks: a setpoint of the round under way takes
+it back at once, a late one of the same period from the next round on. A hold (a setpoint keyed
+``(t, 0)``, P = Q = 0 through the limits) leaves its BESS at that setpoint and counts its controller
+as converged until it sends a regular setpoint again; a hold keyed to another period or with other
+values is rejected, and so is a setpoint beyond the converter ratings.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -30,7 +37,7 @@ import numpy as np
 from bess_msgs_py import topics
 from bess_msgs_py.errors import ProtocolError
 from bess_msgs_py.messages import BatteryReading, BusVoltage, GridState, PeriodSummary, Setpoint, ZoneMeasurement
-from bess_msgs_py.protocol import CLOSE_STAMP_S, HOLD_ITERATION, StopRule, stamp_s
+from bess_msgs_py.protocol import CLOSE_STAMP_S, FALLBACK, HELD, HOLD_ITERATION, OPTIMISED, StopRule, stamp_s
 from grid_sim_node.choices import CENTRALIZED, DISTRIBUTED, NONE, PLANT_MODES
 from grid_sim_node.config import SystemConfig
 from grid_sim_node.limits import count_outside
@@ -74,8 +81,18 @@ class PeriodClosed:
     voltage_violations: int  # nodes outside the band with the applied setpoints
     plant_clipped_units: int  # BESS whose setpoint the inverter limits changed
     held_units: tuple[int, ...]  # BESS nodes held for a controller that stepped out
+    bess_mode: tuple[int, ...]  # per BESS: protocol.OPTIMISED, FALLBACK (in any round) or HELD at the close
     rejected_messages: int  # messages rejected so far in the case
     last: bool  # the case is complete
+
+
+@dataclass(frozen=True)
+class DeadlineMissed:
+    """Round ``(period, iteration)`` closed at its deadline without these BESS's setpoints (now in fallback)."""
+
+    period: int
+    iteration: int
+    bess_nodes: tuple[int, ...]
 
 
 @dataclass(frozen=True)
@@ -86,7 +103,7 @@ class CaseComplete:
     total_iterations: int
 
 
-Action = Send | ClockTick | Rejected | PeriodClosed | CaseComplete
+Action = Send | ClockTick | Rejected | PeriodClosed | DeadlineMissed | CaseComplete
 
 
 @dataclass(frozen=True)
@@ -102,16 +119,18 @@ class PlantRoundSettings:
     n_periods: int | None  # None: no end (a caller that stops by itself)
     v_lower_pu: float
     v_upper_pu: float
+    round_deadline_s: float = math.inf  # steady-clock wait for a round's setpoints before fallback, s
 
     def __post_init__(self) -> None:
         if self.mode not in PLANT_MODES:
             raise ProtocolError(f"plant mode {self.mode!r} unknown; expected one of {PLANT_MODES}")
 
     @classmethod
-    def from_config(cls, cfg: SystemConfig, mode: str, n_periods: int | None) -> PlantRoundSettings:
+    def from_config(cls, cfg: SystemConfig, mode: str, n_periods: int | None,
+                    round_deadline_s: float = math.inf) -> PlantRoundSettings:
         """The settings of a feeder described by ``cfg``."""
         return cls(mode, tuple(cfg.bess.nodes), zone_node_numbers(cfg), cfg.buses.n_nodes, cfg.control.stop_rule,
-                   cfg.control.period_s, n_periods, cfg.v_lower_pu, cfg.v_upper_pu)
+                   cfg.control.period_s, n_periods, cfg.v_lower_pu, cfg.v_upper_pu, round_deadline_s)
 
 
 class PlantRound:
@@ -123,6 +142,7 @@ class PlantRound:
         self.settings = settings
         self.injections = injections
         self.bess_nodes = list(settings.bess_nodes)
+        self._unit = {b: z for z, b in enumerate(self.bess_nodes)}
         self._zone_index = {b: reduced_index(nodes) for b, nodes in settings.zone_nodes.items()}
         self._zone_voltage_index = {b: reduced_to_full(idx) for b, idx in self._zone_index.items()}
         self._state_nodes = list(range(2, settings.n_nodes + 1))
@@ -134,18 +154,23 @@ class PlantRound:
         self.total_iterations = 0
         self.rejected = 0
         self.held: dict[int, tuple[float, float]] = {}  # BESS node -> (P, Q) held for a controller that stepped out
+        self.fallback: set[int] = set()  # BESS whose controller missed a deadline: volt-var, not waited for
+        self._rejoining: set[int] = set()  # fallback BESS whose controller spoke late: awaited from the next round
+        self._fell_back: set[int] = set()  # BESS in fallback in any round of the period under way
         self._got: dict[int, Setpoint] = {}
         self._awaited: set[int] = set()  # BESS whose setpoint for the current round is still due
+        self._opened_s = 0.0  # steady-clock time the current round opened
+        self._voltage = np.ones(settings.n_nodes)  # the last measured node voltages (fallback's input)
         self._last: tuple[np.ndarray, np.ndarray, PlantMeasurement] | None = None
 
     # --- events ------------------------------------------------------------------------------------
-    def begin_period(self) -> list[Action]:
+    def begin_period(self, now_s: float = 0.0) -> list[Action]:
         """Start the next period: set PV and load, send what the controllers of the mode need."""
         if self.open or self.done:
             raise ProtocolError("begin_period while a period is under way or after the case is complete")
         t = self.period + 1
         self.period, self.open, self._last = t, True, None
-        self._new_round()
+        self._fell_back = set(self.fallback)
         self.plant.set_operating_point(*self.injections(t))
         stamp = self._stamp(0)
         actions: list[Action] = [ClockTick(stamp)]
@@ -153,64 +178,106 @@ class PlantRound:
         mode = self.settings.mode
         if mode == CENTRALIZED:
             self.iteration = 1
+            self._new_round(now_s)
             actions.append(Send(topics.GRID_STATE, GridState(t, 0, stamp, self._state_nodes, self.plant.p_base,
                                                              self.plant.q_base, self.bess_nodes,
                                                              self.plant.energy_puh.copy())))
+            actions += self._try_round(now_s)
         elif mode == DISTRIBUTED:
             self.iteration = 1
-            actions += self._measurements(0, self.plant.measure(zeros, zeros))
+            measurement = self.plant.measure(zeros, zeros)
+            self._voltage = measurement.voltage_pu
+            self._new_round(now_s)
+            actions += self._measurements(0, measurement)
+            actions += self._try_round(now_s)
         else:
             actions += self._close(0, zeros, zeros, self.plant.measure(zeros, zeros), converged=True)
         return actions
 
-    def on_setpoint(self, bess_node: int, sp: Setpoint) -> list[Action]:
+    def on_setpoint(self, bess_node: int, sp: Setpoint, now_s: float = 0.0) -> list[Action]:
         """A setpoint for ``bess_node`` arrived (already decoded and validated as a message)."""
         topic = topics.setpoint(bess_node)
         if bess_node not in self._zone_index:
             return self._reject(topic, f"BESS {bess_node} is not one of this feeder's {self.bess_nodes}")
         if sp.iteration == HOLD_ITERATION:
-            self.held[bess_node] = (sp.p_setpoint_pu, sp.q_setpoint_pu)
-            self._awaited.discard(bess_node)
-            return self._try_round()
+            return self._on_hold(bess_node, sp, now_s)
+        unit = self._unit[bess_node]
+        if not self.plant.within_ratings(sp.p_setpoint_pu, sp.q_setpoint_pu, unit):
+            return self._reject(topic, f"beyond the converter ratings: P={sp.p_setpoint_pu:g}, Q={sp.q_setpoint_pu:g}")
         if not self.open:
             return self._reject(topic, "no period is under way")
         key, current = (sp.period, sp.iteration), (self.period, self.iteration)
         if key < current:
+            if bess_node in self.fallback and sp.period == self.period:  # its controller is back, a round late
+                self._rejoining.add(bess_node)
+                return []
             return self._reject(topic, f"stale: (period, iteration) {key} is older than {current}")
         if key != current:
             return self._reject(topic, f"ahead of the round: {key} while the plant is at {current}")
         if bess_node in self._got:
             return self._reject(topic, f"duplicate setpoint for {key}")
         self.held.pop(bess_node, None)
+        self.fallback.discard(bess_node)
         self._got[bess_node] = sp
         self._awaited.discard(bess_node)
-        return self._try_round()
+        return self._try_round(now_s)
+
+    def on_tick(self, now_s: float) -> list[Action]:
+        """Deadline check: a round open longer than ``round_deadline_s`` closes with what it has."""
+        if not self.open or not self._awaited or now_s - self._opened_s <= self.settings.round_deadline_s:
+            return []
+        missed = tuple(sorted(self._awaited))
+        self.fallback.update(missed)
+        self._fell_back.update(missed)
+        self._awaited.clear()
+        return [DeadlineMissed(self.period, self.iteration, missed), *self._try_round(now_s)]
+
+    def _on_hold(self, bess_node: int, sp: Setpoint, now_s: float) -> list[Action]:
+        """A controller stepped out; its hold is what it may leave: P = Q = 0 through the limits, this period."""
+        topic = topics.setpoint(bess_node)
+        unit = self._unit[bess_node]
+        safe = self.plant.safe()
+        p_ok = abs(sp.p_setpoint_pu - safe.p_pu[unit]) <= 1e-9 or abs(sp.p_setpoint_pu) <= 1e-12
+        if not p_ok or abs(sp.q_setpoint_pu) > 1e-12:
+            return self._reject(topic, f"hold with P={sp.p_setpoint_pu:g}, Q={sp.q_setpoint_pu:g}: a controller "
+                                f"stepping out leaves P = Q = 0 within the limits")
+        if not max(self.period - 1, 0) <= sp.period <= max(self.period, 0):  # this period or the one before
+            return self._reject(topic, f"hold keyed to period {sp.period} while the plant is at {self.period}")
+        self.held[bess_node] = (sp.p_setpoint_pu, sp.q_setpoint_pu)
+        self._awaited.discard(bess_node)
+        return self._try_round(now_s)
 
     # --- the round ---------------------------------------------------------------------------------
-    def _try_round(self) -> list[Action]:
-        if not self.open or self.settings.mode == NONE:
+    def _try_round(self, now_s: float) -> list[Action]:
+        if not self.open or self.settings.mode == NONE or self._awaited:
             return []
-        if self._awaited:
-            return []
-        got = self._got
-        k = self.iteration
-        p = np.array([got[b].p_setpoint_pu if b in got else self.held[b][0] for b in self.bess_nodes])
-        q = np.array([got[b].q_setpoint_pu if b in got else self.held[b][1] for b in self.bess_nodes])
+        got, held, k = self._got, self.held, self.iteration
+        fallback = self.plant.fallback(self._voltage) if self.fallback else None
+        p = np.empty(len(self.bess_nodes))
+        q = np.empty(len(self.bess_nodes))
+        for z, b in enumerate(self.bess_nodes):
+            if b in got:
+                p[z], q[z] = got[b].p_setpoint_pu, got[b].q_setpoint_pu
+            elif b in held:
+                p[z], q[z] = held[b]
+            else:
+                p[z], q[z] = fallback.p_pu[z], fallback.q_pu[z]
         if self.settings.mode == CENTRALIZED:
-            return self._close(1, p, q, self.plant.measure(p, q), converged=True)
+            return self._close(1, p, q, self.plant.measure(p, q), converged=not self.fallback)
         stop = self.settings.stop
         if k > 1:
-            converged = all(b in self.held or stop.met(got[b].max_voltage_change_pu, got[b].primal_residual_pu)
+            converged = all(b not in got or stop.met(got[b].max_voltage_change_pu, got[b].primal_residual_pu)
                             for b in self.bess_nodes)
             if converged or k - 1 >= stop.max_iterations:
                 assert self._last is not None
                 return self._close(k - 1, *self._last, converged=converged)
         measurement = self.plant.measure(p, q)
         self._last = (p, q, measurement)
-        self._new_round()
+        self._voltage = measurement.voltage_pu
         actions = self._measurements(k, measurement)
         self.iteration = k + 1
-        return actions
+        self._new_round(now_s)
+        return actions + self._try_round(now_s)
 
     def _measurements(self, k: int, measurement: PlantMeasurement) -> list[Action]:
         """The zone measurements and grid/bus_voltage of iteration ``k``."""
@@ -242,30 +309,37 @@ class PlantRound:
         regulation = plant.regulation_cost_pu(applied.p_pu)
         plant.advance(applied)
         v = measurement.voltage_pu
+        self._voltage = v
         stamp = self._stamp(iterations) + CLOSE_STAMP_S
         soc = plant.soc
+        modes = tuple(HELD if b in self.held else FALLBACK if b in self._fell_back else OPTIMISED
+                      for b in self.bess_nodes)
         actions.append(Send(topics.PERIOD_SUMMARY, PeriodSummary(
             t, 0, stamp, iterations, measurement.flow.loss_eq13_pu, measurement.flow.loss_physical_pu, regulation,
-            float(v.max()), float(v.min()), self.bess_nodes, applied.p_pu, applied.q_pu, soc)))
+            float(v.max()), float(v.min()), self.bess_nodes, applied.p_pu, applied.q_pu, soc,
+            np.array(modes, dtype=float))))
         for z, b in enumerate(self.bess_nodes):
             actions.append(Send(topics.battery_state(b), BatteryReading(t, stamp, b, float(soc[z]),
                                                                         float(applied.p_pu[z]))))
         self.total_iterations += iterations
         self.open, self.iteration = False, 0
-        self._new_round()
+        self._got, self._awaited = {}, set()
         last = s.n_periods is not None and t + 1 >= s.n_periods
         actions.append(PeriodClosed(t, iterations, converged, measurement, regulation,
                                     count_outside(v, s.v_lower_pu, s.v_upper_pu), int(np.sum(applied.clipped)),
-                                    tuple(sorted(self.held)), self.rejected, last))
+                                    tuple(sorted(self.held)), modes, self.rejected, last))
         if last:
             self.done = True
             actions += [ClockTick(stamp), CaseComplete(t + 1, self.total_iterations)]
         return actions
 
-    def _new_round(self) -> None:
-        """Await a setpoint from every BESS that is not held."""
+    def _new_round(self, now_s: float) -> None:
+        """Await a setpoint from every BESS that is neither held nor in fallback (a late speaker rejoins)."""
+        self.fallback -= self._rejoining
+        self._rejoining.clear()
         self._got = {}
-        self._awaited = set(self.bess_nodes) - set(self.held)
+        self._awaited = set(self.bess_nodes) - set(self.held) - self.fallback
+        self._opened_s = now_s
 
     def _reject(self, topic: str, reason: str) -> list[Action]:
         self.rejected += 1

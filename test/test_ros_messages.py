@@ -40,7 +40,7 @@ def test_round_trips_are_exact():
     nodes, values = mb.packet()
     assert nodes == [8, 9] and values.shape == (2, 2) and values[1, 1] == 3.0
     ps = PeriodSummary(0, 0, 0.1, 117, 0.01, 0.011, 0.002, 1.05, 1.0, [9, 10], np.array([-0.2, -0.2]),
-                       np.array([0.1, 0.2]), np.array([0.5, 0.5]))
+                       np.array([0.1, 0.2]), np.array([0.5, 0.5]), np.array([0, 1]))
     assert PeriodSummary.from_msg(to_ros_message(ps), "grid/period_summary", {9, 10}).iterations == 117
     gs = GridState(0, 0, 0.0, [2, 3], np.array([0.1, 0.2]), np.array([0.0, 0.1]), [9], np.array([0.7]))
     assert GridState.from_msg(to_ros_message(gs), "grid/state", NODES, {9}).bess_nodes == [9]
@@ -99,7 +99,7 @@ def _all_messages():
             ZoneMeasurement.from_msg(zone_msg(), "t", NODES),
             GridState(0, 0, 0.0, [2, 3], np.array([0.1, 0.2]), np.array([0.0, 0.1]), [9], np.array([0.7])),
             PeriodSummary(5, 0, 300.5, 17, 0.02, 0.021, 0.003, 1.04, 0.98, [9, 10], np.array([0.1, 0.2]),
-                          np.array([0.0, -0.1]), np.array([0.5, 0.6]))]
+                          np.array([0.0, -0.1]), np.array([0.5, 0.6]), np.array([2, 0]))]
 
 
 def _same(a, b) -> bool:

@@ -153,10 +153,13 @@ def test_zone_rejects_foreign_stale_and_out_of_round_measurements(cfg):
     assert [type(a) for a in out] == [Send] and isinstance(out[0].message, Multipliers)
     (again,) = zone.on_measurement(m0, 0.0)  # duplicate period start
     assert isinstance(again, Rejected) and "stale" in again.reason
-    ahead = dataclasses.replace(m0, iteration=4)
+    ahead = dataclasses.replace(m0, period=3, iteration=4)
     (rej,) = zone.on_measurement(ahead, 0.0)
-    assert isinstance(rej, Rejected) and "unexpected round" in rej.reason
-    assert zone.rejected == 3
+    assert isinstance(rej, Rejected) and "beyond the next" in rej.reason
+    absurd = dataclasses.replace(m0, iteration=1, bus_voltage_pu=m0.bus_voltage_pu * 3)
+    (rej,) = zone.on_measurement(absurd, 0.0)
+    assert isinstance(rej, Rejected) and "plausible" in rej.reason
+    assert zone.rejected == 4
 
 
 def test_zone_waits_for_its_neighbours_then_passes_a_silent_one_over_at_the_deadline(cfg):
@@ -213,9 +216,10 @@ def test_deactivated_zone_holds_within_limits_and_stops_answering(cfg):
     assert hold.topic == topics.setpoint(9) and hold.message.iteration == 0
     assert hold.message.p_setpoint_pu == 0.0 and hold.message.q_setpoint_pu == 0.0
     assert zone.on_measurement(dataclasses.replace(m0, period=1), 0.0) == []
-    zone.activate()
-    out = zone.on_measurement(dataclasses.replace(m0, period=1), 0.0)
-    assert isinstance(out[0], ZonePeriodReport) and out[0].period == 0
+    (report,) = zone.activate()  # the account of the period it stepped out of
+    assert isinstance(report, ZonePeriodReport) and report.period == 0
+    later = zone.on_measurement(dataclasses.replace(m0, period=5), 0.0)  # whatever period the plant is in by now
+    assert isinstance(later[0], Send) and later[0].message.period == 5
 
 
 def test_period_report_carries_the_stop_rule_verdict(cfg):

@@ -94,6 +94,7 @@ class PeriodSeries:
     p_applied_pu: np.ndarray  # (T, k)
     q_applied_pu: np.ndarray
     soc: np.ndarray  # (T, k) after each period
+    bess_mode: np.ndarray | None = None  # (T, k) protocol.OPTIMISED / FALLBACK / HELD, where the bag has it
 
     @property
     def n_periods(self) -> int:
@@ -151,7 +152,8 @@ def _summary(rows: list[Labelled]) -> PeriodSeries:
     return PeriodSeries(np.array([r.period for r in rows]), col("iterations"),
                         col("loss_eq13_pu"), col("loss_physical_pu"), col("regulation_cost_pu"), col("v_max_pu"),
                         col("v_min_pu"), rows[0].blocks["bess_nodes"].astype(int), mat("p_applied_pu"),
-                        mat("q_applied_pu"), mat("soc"))
+                        mat("q_applied_pu"), mat("soc"),
+                        mat("bess_mode").astype(int) if all("bess_mode" in r.blocks for r in rows) else None)
 
 
 def _iterations(rows: list[Labelled]) -> IterationSeries:

@@ -46,6 +46,7 @@ class StepRule:
     paper_eta: float = 0.01
     paper_mu: float = 0.01
     paper_kappa: float = 0.01
+    divergence_residual_pu: float = float("inf")  # a primal residual beyond this halves the steps (``update``)
 
     def __post_init__(self) -> None:
         if self.mode not in STEP_RULES:
@@ -144,6 +145,7 @@ class ZoneAgent:
     _t: float = field(init=False, default=1.0)
     _iterate: ZoneIterate | None = field(init=False, default=None)
     _v_prev: np.ndarray | None = field(init=False, default=None)
+    backoffs: int = field(init=False, default=0)  # periods in which the steps were halved (``update``)
 
     def __post_init__(self) -> None:
         nz = len(self.model.nodes)
@@ -157,6 +159,16 @@ class ZoneAgent:
         self._lower_bound = np.zeros(6 * nz + 2)
         self._lower_bound[2 * nz:3 * nz][self._free] = -np.inf
         self._lower_bound[4 * nz:5 * nz][self._free] = -np.inf
+        self._upper_bound = np.full(6 * nz + 2, np.inf)
+
+    def set_dual_box(self, theta: float, nu: float, rho: float, kappa: float) -> None:
+        """Keep the dual iterate in a box (each bound far beyond any optimal multiplier of the problem), so
+        that no input, however wrong, can make the ascent run away. Free multipliers get ``-bound`` below."""
+        nz = len(self.model.nodes)
+        self._upper_bound = np.r_[np.full(2 * nz, theta), np.full(2 * nz, nu), np.full(2 * nz, rho), kappa, kappa]
+        self._lower_bound[2 * nz:3 * nz][self._free] = -nu
+        self._lower_bound[4 * nz:5 * nz][self._free] = -rho
+        self.y = Multipliers(np.clip(self.y.data, self._lower_bound, self._upper_bound), nz)
 
     # --- period ------------------------------------------------------------------------------
     def begin_period(self, data: ZonePeriodData) -> None:
@@ -167,6 +179,7 @@ class ZoneAgent:
         period (the adaptive restart drops it where the drift turns). Otherwise it is reset.
         """
         self.period = data
+        self._step_factor = 1.0  # 0.5 for the rest of a period knocked out of its region of convergence
         if not self.rule.momentum_across_periods:
             self._t = 1.0
             self._y_prev = self.y.stacked()
@@ -282,17 +295,20 @@ class ZoneAgent:
         grad[6 * nz] = energy_next - data.energy_max_puh
         grad[6 * nz + 1] = data.energy_min_puh - energy_next
         step = self._diag_steps * grad
+        if self._step_factor != 1.0:
+            step *= self._step_factor
         if self._block_nu is not None:
             free = self._free_index
-            step[2 * nz + free] = self._block_nu @ grad[2 * nz + free]
-            step[4 * nz + free] = self._block_rho @ grad[4 * nz + free]
+            step[2 * nz + free] = self._step_factor * (self._block_nu @ grad[2 * nz + free])
+            step[4 * nz + free] = self._step_factor * (self._block_rho @ grad[4 * nz + free])
         y = self.y.data
-        y_new = np.maximum(y + step, self._lower_bound)
+        y_new = np.clip(y + step, self._lower_bound, self._upper_bound)
         if self.rule.mode == ACCELERATED:
             if (y_new - y) @ (y_new - self._y_prev) < 0.0:  # adaptive restart (O'Donoghue-Candes)
                 self._t = 1.0
             t_next = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * self._t**2))
-            y_next = np.maximum(y_new + (self._t - 1.0) / t_next * (y_new - self._y_prev), self._lower_bound)
+            y_next = np.clip(y_new + (self._t - 1.0) / t_next * (y_new - self._y_prev), self._lower_bound,
+                             self._upper_bound)
             self._t = t_next
         else:
             y_next = y_new
@@ -311,6 +327,14 @@ class ZoneAgent:
             grad[6 * nz + 1] / data.period_h,
             0.0,
         )
+        if residual > self.rule.divergence_residual_pu and self._step_factor == 1.0:
+            # far outside anything the problem allows: a wrong input (or a neighbour restarted cold) has
+            # knocked the ascent out of the region where the tuned steps converge. Halve them for the rest
+            # of the period and drop the momentum; the next period starts with the tuned steps again.
+            self._step_factor = 0.5
+            self._y_prev = self.y.stacked()
+            self._t = 1.0
+            self.backoffs += 1
         return dv, residual
 
     # --- neighbour packets ------------------------------------------------------------------

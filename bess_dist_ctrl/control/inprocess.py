@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bess_dist_ctrl.control.dual_ascent import ACCELERATED, PAPER_EXACT, StepRule, ZoneAgent
-from bess_dist_ctrl.control.rounds import CentralReport, CentralRound, ZoneLimits, ZoneRound
+from bess_dist_ctrl.control.rounds import CentralReport, CentralRound, DualBounds, ZoneLimits, ZoneRound
 from bess_msgs_py import topics
 from bess_msgs_py.errors import ConfigError, ProtocolError
 from bess_msgs_py.messages import BusVoltage, Setpoint
@@ -40,14 +40,16 @@ def step_rule(cfg: SystemConfig, mode: str) -> StepRule:
     return StepRule(mode=PAPER_EXACT if mode == PAPER_EXACT_MODE else ACCELERATED, scale=c.step_scale,
                     momentum_across_periods=c.momentum_across_periods,
                     paper_theta=c.paper_step_theta, paper_eta=c.paper_step_eta,
-                    paper_mu=c.paper_step_mu, paper_kappa=c.paper_step_kappa)
+                    paper_mu=c.paper_step_mu, paper_kappa=c.paper_step_kappa,
+                    divergence_residual_pu=c.divergence_residual_pu)
 
 
 def zone_rounds(cfg: SystemConfig, feeder: Feeder, mode: str) -> list[ZoneRound]:
     """One zone round machine per BESS of ``cfg``, in zone-id order."""
     rule = step_rule(cfg, mode)
-    return [ZoneRound(model, rule, ZoneLimits.from_config(model, cfg), cfg.bess.nodes, cfg.control.stop_rule)
-            for model in build_zone_models(cfg, feeder)]
+    bounds = DualBounds.from_config(cfg, feeder)
+    return [ZoneRound(model, rule, ZoneLimits.from_config(model, cfg), cfg.bess.nodes, cfg.control.stop_rule,
+                      bounds=bounds) for model in build_zone_models(cfg, feeder)]
 
 
 def neighbour_packets(agents: list[ZoneAgent]) -> dict[int, tuple[list[int], np.ndarray]]:

@@ -18,6 +18,14 @@ Zone round (the plant decides when a period ends):
 - a neighbour silent for ``neighbour_timeout_s`` after the measurement: its last packet (or zeros)
   is used and it is not waited for again until it speaks;
 - deactivate: send a hold (setpoint ``(t, 0)`` at P = Q = 0 clipped into the limits) and stop answering.
+
+Faults: a zone that starts (or restarts) in the middle of a period, or whose period start was lost,
+begins the period from the first measurement of it that it hears (each carries the period's data)
+and answers from that round on; a lost measurement is skipped the same way. A plant silent for
+``plant_timeout_s`` is reported once (:class:`PlantLost`); the zone then follows the next
+measurement it hears, whatever its period (a restarted plant). A neighbour packet with a value
+beyond :class:`DualBounds` is rejected, the zone's own dual iterate is kept inside them, and a
+non-finite figure never leaves the zone.
 """
 
 from __future__ import annotations
@@ -44,6 +52,7 @@ from grid_sim_node.rounds import Rejected, Send
 from grid_sim_node.zones import ZoneModel
 
 CLIP_TOL = 1e-12  # a setpoint counts as clipped when the limits moved it by more than this, p.u.
+PLAUSIBLE_VOLTAGE_PU = (0.5, 1.5)  # a measured voltage outside this is not a distribution feeder's, p.u.
 
 
 @dataclass(frozen=True)
@@ -67,6 +76,42 @@ class NeighboursMissing:
     period: int
     iteration: int
     missing: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class PlantLost:
+    """No measurement from the plant for ``silent_s``: nothing this controller sends can be applied fresh."""
+
+    bess_node: int
+    period: int
+    silent_s: float
+
+
+@dataclass(frozen=True)
+class DualBounds:
+    """A box far around every optimal multiplier of the problem (``factor`` times its physical scale).
+
+    From the Lagrangian minimiser ``P = -(p_base + theta + R^-1 nu)/c``: ``theta`` is a power, so its
+    scale is the largest total injection ``P_scale`` (all loads, all PV, all BESS); ``nu`` and ``rho`` are
+    voltages, ``R P_scale`` and ``X Q_scale`` with the largest path impedance; ``kappa`` enters as
+    ``dT kappa`` next to ``nu``. On the 24-hour case the multipliers stay 17-120 times below these
+    scales, so a box of ``factor`` (config ``control.dual_bound_factor``) times them never binds.
+    """
+
+    theta: float = math.inf
+    nu: float = math.inf
+    rho: float = math.inf
+    kappa: float = math.inf
+
+    @classmethod
+    def from_config(cls, cfg: SystemConfig, feeder: Feeder) -> DualBounds:
+        """The bounds of the feeder described by ``cfg``."""
+        f = cfg.control.dual_bound_factor
+        p_scale = float(np.abs(cfg.buses.p_load_peak_pu).sum() + cfg.pv_rating_pu * len(cfg.pv_nodes)
+                        + cfg.bess.p_max_pu.sum())
+        q_scale = float(np.abs(cfg.buses.q_load_peak_pu).sum() + cfg.bess.s_max_pu.sum())
+        nu = f * float(feeder.path_resistance().max()) * p_scale
+        return cls(f * p_scale, nu, f * float(feeder.path_reactance().max()) * q_scale, nu / cfg.control.period_h)
 
 
 @dataclass(frozen=True)
@@ -126,7 +171,7 @@ def zone_period_data(model: ZoneModel, problem: PeriodProblem) -> ZonePeriodData
 
 def _fresh_stats() -> dict[str, int]:
     return {"clipped": 0, "voltage_violations": 0, "missing_neighbour_events": 0, "iterations": 0,
-            "late_packets": 0}
+            "late_packets": 0, "rejected_this_period": 0, "non_finite_replaced": 0, "skipped_rounds": 0}
 
 
 @dataclass
@@ -140,10 +185,14 @@ class ZoneRound:
     stop: StopRule  # only for the report: the plant decides when a period ends
     neighbour_timeout_s: float = math.inf
     active: bool = True
+    bounds: DualBounds = field(default_factory=DualBounds)
+    plant_timeout_s: float = math.inf
     agent: ZoneAgent = field(init=False)
 
     def __post_init__(self) -> None:
         self.agent = ZoneAgent(self.model, self.rule)
+        b = self.bounds
+        self.agent.set_dual_box(b.theta, b.nu, b.rho, b.kappa)
         self.bess_node = self.model.bess_node
         self.neighbours = [self.bess_nodes[z] for z in self.model.neighbour_zones]
         self.neighbour_zone = {self.bess_nodes[z]: z for z in self.model.neighbour_zones}
@@ -161,12 +210,17 @@ class ZoneRound:
         self._packets: dict[tuple[int, int], dict[int, Multipliers]] = {}
         self._last_packet: dict[int, Multipliers] = {}
         self._silent: set[int] = set()  # neighbours that timed out: not waited for until they speak again
+        self._complete_packets: set[tuple[int, tuple[int, ...]]] = set()  # (neighbour, nodes) checked complete
+        self._heard_plant_s: float | None = None  # steady-clock time of the last measurement
+        self.plant_lost = False
 
     # --- lifecycle events --------------------------------------------------------------------------
     def activate(self) -> list:
-        """Answer rounds again from the next measurement on."""
+        """Answer rounds again from the next measurement on, whatever period the plant is in by then."""
         self.active = True
-        return []
+        actions = [self.period_report()] if self.period >= 0 else []  # the period it stepped out of
+        self._follow_new_run()
+        return actions
 
     def deactivate(self, stamp_s: float) -> list:
         """Step out: hold the BESS at P = Q = 0 clipped into the limits of the current period."""
@@ -181,30 +235,41 @@ class ZoneRound:
         if not self.active:
             return []
         topic = topics.zone_measurement(self.bess_node)
+        if m.zone_nodes == self.zone_nodes and self.plant_lost:
+            self._follow_new_run()  # the plant is back, maybe restarted: follow it into its run
         try:
             if m.zone_nodes != self.zone_nodes:
                 raise MessageRejected(topic, f"zone nodes {m.zone_nodes} are not this zone's {self.zone_nodes}")
-            if m.iteration == 0:
-                if m.period <= self.period:
+            v = m.bus_voltage_pu
+            if not (PLAUSIBLE_VOLTAGE_PU[0] <= v.min() and v.max() <= PLAUSIBLE_VOLTAGE_PU[1]):
+                raise MessageRejected(topic, f"voltage outside the plausible {PLAUSIBLE_VOLTAGE_PU} p.u.")
+            starts = m.period > self.period
+            if starts and self.period >= 0 and m.period > self.period + 1:
+                raise MessageRejected(topic, f"keyed to period {m.period}, beyond the next one ({self.period + 1})")
+            if not starts:
+                if m.iteration == 0:
                     raise MessageRejected(topic, f"stale: period {m.period} already started")
-            else:
                 check_fresh(topic, (m.period, m.iteration), (self.period, self.waiting))
-                if (m.period, m.iteration) != (self.period, self.waiting):
-                    raise MessageRejected(topic, f"unexpected round {(m.period, m.iteration)}")
         except MessageRejected as err:
             return self._reject(err)
+        self._heard_plant_s = now_s
         actions: list = []
-        if m.iteration == 0:
+        if starts:  # a period start; or, if its start was lost (or this zone just came up), any of its rounds
             if self.period >= 0:
                 actions.append(self.period_report())
             self._begin_period(m)
-            nxt = 1
+            if m.iteration > 0:
+                self.stats["skipped_rounds"] += m.iteration
+        elif self._computed is None or self._computed[0] != self.period:
+            self.stats["skipped_rounds"] += 1  # no minimiser of this period yet: nothing to update, go on
         else:
+            if m.iteration > self.waiting:  # a measurement was lost on the way: go on from this one
+                self.stats["skipped_rounds"] += m.iteration - self.waiting
             self.report = self.agent.update(m.bus_voltage_pu)
             self.stats["iterations"] = m.iteration
             self.stats["voltage_violations"] += count_outside(m.bus_voltage_pu, self.limits.v_lower,
                                                               self.limits.v_upper)
-            nxt = m.iteration + 1
+        nxt = m.iteration + 1
         self.waiting = nxt
         self.stamp_s = m.stamp_s
         self.wait_since_s = now_s
@@ -220,9 +285,22 @@ class ZoneRound:
         try:
             if neighbour not in self.expected_from:
                 raise MessageRejected(topic, f"BESS {neighbour} is not a neighbour of zone {self.bess_node}")
-            lacking = self.expected_from[neighbour] - set(mm.boundary_nodes)
-            if lacking:
-                raise MessageRejected(topic, f"lacks boundary nodes {sorted(lacking)} adjacent to this zone")
+            nodes = tuple(mm.boundary_nodes)
+            if (neighbour, nodes) not in self._complete_packets:
+                lacking = self.expected_from[neighbour] - set(nodes)
+                if lacking:
+                    raise MessageRejected(topic, f"lacks boundary nodes {sorted(lacking)} adjacent to this zone")
+                self._complete_packets.add((neighbour, nodes))
+            nu_bound, rho_bound = self.bounds.nu + self.limits.period_h * self.bounds.kappa, self.bounds.rho
+            if (max(map(abs, mm.nu_effective.tolist())) > nu_bound
+                    or max(map(abs, mm.rho.tolist())) > rho_bound):
+                raise MessageRejected(topic, "multipliers beyond the bounds of the problem "
+                                      f"(|nu - dT kappa| <= {nu_bound:.3g}, |rho| <= {rho_bound:.3g})")
+            if self.period >= 0 and mm.period > self.period + 1:
+                raise MessageRejected(topic, f"keyed to period {mm.period}, beyond the next one ({self.period + 1})")
+            if mm.iteration > self.stop.max_iterations + 1:
+                raise MessageRejected(topic, f"keyed to iteration {mm.iteration}, beyond the cap of a period "
+                                      f"({self.stop.max_iterations})")
             if mm.period < self.period:  # speculative packet of a period that has ended: not an error
                 self.stats["late_packets"] += 1
                 return []
@@ -236,8 +314,15 @@ class ZoneRound:
         return self._try_compute() if self.active else []
 
     def on_tick(self, now_s: float) -> list:
-        """Deadline check: neighbours silent for ``neighbour_timeout_s`` since the measurement are passed over."""
-        if not self.active or self.period < 0 or self._computed == (self.period, self.waiting):
+        """Deadline checks: the plant's watchdog, and neighbours silent for ``neighbour_timeout_s`` since the
+        measurement are passed over."""
+        if not self.active or self.period < 0:
+            return []
+        heard = self._heard_plant_s
+        if not self.plant_lost and heard is not None and now_s - heard > self.plant_timeout_s:
+            self.plant_lost = True
+            return [PlantLost(self.bess_node, self.period, now_s - heard)]
+        if self._computed == (self.period, self.waiting) or self.plant_lost:
             return []
         if now_s - self.wait_since_s <= self.neighbour_timeout_s:
             return []
@@ -255,6 +340,12 @@ class ZoneRound:
                                 self.report[1], self.rejected, dict(self.stats))
 
     # --- internals ---------------------------------------------------------------------------------
+    def _follow_new_run(self) -> None:
+        """Forget the round state of the lost plant's run (the multipliers stay: a warm start)."""
+        self.period, self.waiting, self._computed = -1, 0, None
+        self._packets, self._silent = {}, set()
+        self.plant_lost = False
+
     def _begin_period(self, m: ZoneMeasurement) -> None:
         self.data = self.limits.period_data(m.p_base_pu, m.q_base_pu, m.energy_puh)
         self.agent.begin_period(self.data)
@@ -281,15 +372,19 @@ class ZoneRound:
         it = self.agent.compute_setpoint(self.agent.remote_from_packets(packets))
         raw_p, raw_q = it.p_pu[self.model.bess_local], it.q_pu[self.model.bess_local]
         p, q = self.agent.limit(it.p_setpoint_pu, it.q_setpoint_pu)  # belt and braces: never out of limits
-        if abs(p - raw_p) > CLIP_TOL or abs(q - raw_q) > CLIP_TOL:
+        if not (math.isfinite(raw_p) and math.isfinite(raw_q)):
+            self.stats["non_finite_replaced"] += 1
+        elif abs(p - raw_p) > CLIP_TOL or abs(q - raw_q) > CLIP_TOL:
             self.stats["clipped"] += 1
         self._packets.pop(key, None)
         self._computed = key  # ``waiting`` stays until the measurement of this round arrives
+        figures = tuple(x if not math.isnan(x) else math.inf for x in self.report)  # NaN never leaves: "not yet"
         return [Send(topics.setpoint(self.bess_node), Setpoint(self.period, self.waiting, self.stamp_s, p, q,
-                                                                *self.report))]
+                                                                *figures))]
 
     def _reject(self, err: MessageRejected) -> list:
         self.rejected += 1
+        self.stats["rejected_this_period"] += 1
         return [Rejected(err.topic, err.reason)]
 
 
@@ -304,11 +399,24 @@ class CentralRound:
         self.active = True
         self.last_period = -1
         self.rejected = 0
+        self.plant_timeout_s = math.inf
+        self.plant_lost = False
+        self._heard_plant_s: float | None = None
 
     def activate(self) -> list:
         """Answer periods again."""
         self.active = True
         return []
+
+    def on_tick(self, now_s: float) -> list:
+        """The plant's watchdog: report a plant silent for ``plant_timeout_s`` once, then follow the next
+        period it sends, whatever its number (a restarted plant)."""
+        heard = self._heard_plant_s
+        if not self.active or self.plant_lost or heard is None or now_s - heard <= self.plant_timeout_s:
+            return []
+        self.plant_lost = True
+        self.last_period = -1
+        return [PlantLost(0, -1, now_s - heard)]
 
     def deactivate(self, stamp_s: float) -> list:
         """Hold every BESS at P = Q = 0 (always within the limits) and stop answering."""
@@ -316,10 +424,11 @@ class CentralRound:
         return [Send(topics.setpoint(b), Setpoint(max(self.last_period, 0), HOLD_ITERATION, stamp_s, 0.0, 0.0,
                                                   0.0, 0.0)) for b in self.bess_nodes]
 
-    def on_state(self, st: GridState) -> list:
+    def on_state(self, st: GridState, now_s: float = 0.0) -> list:
         """The plant's full state of a period: solve and answer every BESS."""
         if not self.active:
             return []
+        self._heard_plant_s, self.plant_lost = now_s, False
         if st.state_nodes != self.state_nodes or st.bess_nodes != self.bess_nodes:
             return self._reject("node or BESS list differs from the configuration")
         if st.period <= self.last_period:

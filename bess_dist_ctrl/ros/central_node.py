@@ -11,24 +11,31 @@ Run: ``python -m bess_dist_ctrl.centralized --ros-args --params-file config/ros/
 
 from __future__ import annotations
 
+import time
+
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float64MultiArray
 
-from bess_dist_ctrl.control.rounds import CentralReport, CentralRound
+from bess_dist_ctrl.control.rounds import CentralReport, CentralRound, PlantLost
 from bess_msgs_py import topics
 from bess_msgs_py.errors import ConfigError, MessageRejected
 from bess_msgs_py.messages import GridState
 from grid_sim_node.feeder import Feeder
+from grid_sim_node.ros import timing
 from grid_sim_node.ros.common import (
+    ERROR,
     OK,
     ROUND_QOS,
     WARN,
     DiagnosticsPublisher,
     Entities,
+    RejectionLog,
     activate_when_matched,
     declare_common,
+    declare_number,
     load_config,
     run_node,
+    seconds_parameter,
 )
 from grid_sim_node.rounds import Rejected, Send
 
@@ -39,12 +46,15 @@ class CentralControllerNode(LifecycleNode):
     def __init__(self) -> None:
         super().__init__("central_ctrl")
         declare_common(self)
+        declare_number(self, "plant_timeout_s", timing.PLANT_TIMEOUT_S,
+                       "steady s without grid/state before the plant is reported lost (ERROR)")
         self.entities = Entities(self)
         self.round: CentralRound | None = None
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
             cfg = load_config(self)
+            plant_timeout_s = seconds_parameter(self, "plant_timeout_s", positive=True)
         except ConfigError as err:
             self.get_logger().error(str(err))
             return TransitionCallbackReturn.FAILURE
@@ -55,6 +65,9 @@ class CentralControllerNode(LifecycleNode):
                      for b in cfg.bess.nodes}
         self.diagnostics = DiagnosticsPublisher(self, e)
         e.subscription(Float64MultiArray, topics.GRID_STATE, self._on_state, ROUND_QOS, raw=True)
+        self.round.plant_timeout_s = plant_timeout_s
+        e.timer(timing.NEIGHBOUR_CHECK_S, lambda: self._run(self.round.on_tick(time.monotonic())))
+        self.rejections = RejectionLog(self)
         self.valid_nodes, self.valid_bess = set(range(2, cfg.buses.n_nodes + 1)), set(cfg.bess.nodes)
         return TransitionCallbackReturn.SUCCESS
 
@@ -86,9 +99,9 @@ class CentralControllerNode(LifecycleNode):
             st = GridState.from_msg(msg, topics.GRID_STATE, self.valid_nodes, self.valid_bess)
         except MessageRejected as err:
             self.round.rejected += 1
-            self._run([Rejected(err.topic, err.reason)])
+            self.rejections(err.topic, err.reason)
             return
-        self._run(self.round.on_state(st))
+        self._run(self.round.on_state(st, time.monotonic()))
 
     def _run(self, actions: list) -> None:
         for action in actions:
@@ -100,8 +113,11 @@ class CentralControllerNode(LifecycleNode):
                     "period": action.period, "status": action.status, "elastic": action.elastic,
                     "solve_ms": action.solve_ms, "clipped_units": action.clipped_units,
                     "rejected_messages": action.rejected_messages})
+            elif isinstance(action, PlantLost):
+                self.diagnostics.publish(ERROR, "plant lost: no grid/state; nothing sent can be applied fresh",
+                                         {"silent_s": round(action.silent_s, 3)})
             elif isinstance(action, Rejected):
-                self.get_logger().warn(f"rejected: {action.topic}: {action.reason}")
+                self.rejections(action.topic, action.reason)
 
 
 def main() -> int:

@@ -20,7 +20,14 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from std_msgs.msg import Float64MultiArray
 
 from bess_dist_ctrl.control.inprocess import step_rule
-from bess_dist_ctrl.control.rounds import NeighboursMissing, ZoneLimits, ZonePeriodReport, ZoneRound
+from bess_dist_ctrl.control.rounds import (
+    DualBounds,
+    NeighboursMissing,
+    PlantLost,
+    ZoneLimits,
+    ZonePeriodReport,
+    ZoneRound,
+)
 from bess_msgs_py import topics
 from bess_msgs_py.errors import ConfigError, MessageRejected
 from bess_msgs_py.messages import Multipliers, ZoneMeasurement
@@ -28,14 +35,17 @@ from grid_sim_node.choices import DISTRIBUTED, ZONE_MODES
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.ros import timing
 from grid_sim_node.ros.common import (
+    ERROR,
     OK,
     ROUND_QOS,
     WARN,
     DiagnosticsPublisher,
     Entities,
+    RejectionLog,
     activate_when_matched,
     choice_parameter,
     declare_common,
+    declare_number,
     integer_parameter,
     load_config,
     run_node,
@@ -48,12 +58,15 @@ from grid_sim_node.zones import build_zone_models
 class ZoneControllerNode(LifecycleNode):
     """Managed controller of one BESS zone."""
 
-    def __init__(self) -> None:
-        super().__init__("bess_ctrl")
+    def __init__(self, name: str = "bess_ctrl") -> None:
+        super().__init__(name)
         declare_common(self)
-        self.declare_parameter("bess_node", 0)
+        declare_number(self, "bess_node", 0, "node number of this controller's BESS (required)")
         self.declare_parameter("mode", DISTRIBUTED)
-        self.declare_parameter("neighbour_timeout_s", timing.NEIGHBOUR_TIMEOUT_S)
+        declare_number(self, "neighbour_timeout_s", timing.NEIGHBOUR_TIMEOUT_S,
+                       "steady s before a silent neighbour's last packet stands in (below the plant's deadline)")
+        declare_number(self, "plant_timeout_s", timing.PLANT_TIMEOUT_S,
+                       "steady s without a measurement before the plant is reported lost (ERROR)")
         self.entities = Entities(self)
         self.round: ZoneRound | None = None
 
@@ -66,12 +79,16 @@ class ZoneControllerNode(LifecycleNode):
                 raise ConfigError("parameter", "bess_node", f"expected one of {list(cfg.bess.nodes)}, got {bess_node}")
             mode = choice_parameter(self, "mode", ZONE_MODES)
             timeout_s = seconds_parameter(self, "neighbour_timeout_s", positive=True)
+            plant_timeout_s = seconds_parameter(self, "plant_timeout_s", positive=True)
         except ConfigError as err:
             self.get_logger().error(str(err))
             return TransitionCallbackReturn.FAILURE
         model = build_zone_models(cfg, Feeder(cfg.buses))[cfg.bess.nodes.index(bess_node)]
+        feeder = Feeder(cfg.buses)
         self.round = ZoneRound(model, step_rule(cfg, mode), ZoneLimits.from_config(model, cfg), cfg.bess.nodes,
-                               cfg.control.stop_rule, timeout_s, active=False)
+                               cfg.control.stop_rule, timeout_s, active=False,
+                               bounds=DualBounds.from_config(cfg, feeder), plant_timeout_s=plant_timeout_s)
+        self.rejections = RejectionLog(self)
         e = self.entities
         self.diagnostics = DiagnosticsPublisher(self, e)
         self.pubs = {t: e.publisher(Float64MultiArray, t, ROUND_QOS)
@@ -139,7 +156,8 @@ class ZoneControllerNode(LifecycleNode):
 
     def _rejected(self, err: MessageRejected) -> None:
         self.round.rejected += 1
-        self._run([Rejected(err.topic, err.reason)])
+        self.round.stats["rejected_this_period"] += 1
+        self.rejections(err.topic, err.reason)
 
     # --- actions -> DDS ----------------------------------------------------------------------------
     def _run(self, actions: list) -> None:
@@ -151,15 +169,19 @@ class ZoneControllerNode(LifecycleNode):
             elif isinstance(action, NeighboursMissing):
                 self.diagnostics.publish(WARN, "missing neighbour multipliers; using last known", {
                     "period": action.period, "iteration": action.iteration, "missing": list(action.missing)})
+            elif isinstance(action, PlantLost):
+                self.diagnostics.publish(ERROR, "plant lost: no measurement; nothing sent can be applied fresh", {
+                    "period": action.period, "silent_s": round(action.silent_s, 3)})
             elif isinstance(action, Rejected):
-                self.get_logger().warn(f"rejected: {action.topic}: {action.reason}")
+                self.rejections(action.topic, action.reason)
 
     def _period_diagnostics(self, r: ZonePeriodReport, force: bool = False) -> None:
-        level = OK if r.converged and not r.stats["missing_neighbour_events"] and not r.rejected_messages else WARN
+        s = r.stats
+        level = OK if r.converged and not s["missing_neighbour_events"] and not s["rejected_this_period"] else WARN
         self.diagnostics.publish(level, "period done", {
             "period": r.period, "converged": r.converged, "max_voltage_change_pu": r.max_voltage_change_pu,
-            "primal_residual_pu": r.primal_residual_pu, "rejected_messages": r.rejected_messages, **r.stats},
-            force=force)
+            "primal_residual_pu": r.primal_residual_pu, "rejected_messages": r.rejected_messages,
+            "step_backoffs": self.round.agent.backoffs, **s}, force=force)
 
     def close(self) -> None:
         """Last diagnostics on process exit."""
@@ -167,6 +189,20 @@ class ZoneControllerNode(LifecycleNode):
             self._period_diagnostics(self.round.period_report(), force=True)
 
 
+def default_name(argv: list[str]) -> str:
+    """``bess_ctrl_<N>`` from a ``-p bess_node:=N`` among the ROS arguments, so that controllers started by
+    hand without a name remap are distinct nodes; ``bess_ctrl`` if no BESS node is given there."""
+    for i, arg in enumerate(argv[:-1]):
+        if arg in ("-p", "--param") and argv[i + 1].startswith("bess_node:="):
+            value = argv[i + 1].split(":=", 1)[1]
+            if value.isdigit():
+                return f"bess_ctrl_{value}"
+    return "bess_ctrl"
+
+
 def main() -> int:
     """Entry point of ``python -m bess_dist_ctrl``."""
-    return run_node(ZoneControllerNode)
+    import sys
+
+    name = default_name(sys.argv)
+    return run_node(lambda: ZoneControllerNode(name))

@@ -7,4 +7,5 @@
     match_timeout_s: 20.0       # how long activation waits for the round's subscribers to match
     bess_node: 0                # 1-based node number of this controller's BESS (required)
     mode: distributed           # distributed (accelerated steps) | paper_exact
-    neighbour_timeout_s: 5.0    # steady-clock wait before using a silent neighbour's last packet
+    neighbour_timeout_s: 1.0    # steady-clock wait before using a silent neighbour's last packet (< round_deadline_s)
+    plant_timeout_s: 10.0       # steady-clock wait for a measurement before the plant is reported lost (ERROR)

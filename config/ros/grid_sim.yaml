@@ -8,3 +8,4 @@
     plant_model: lindistflow    # lindistflow | distflow
     periods: 0                  # 0 = the whole case
     expected_recorders: 1       # subscribers (besides controllers) to wait for before period 0
+    round_deadline_s: 2.0       # steady-clock wait for a round's setpoints; then the missing BESS go to fallback

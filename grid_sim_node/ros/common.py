@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -50,12 +51,18 @@ DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliabi
                              durability=DurabilityPolicy.VOLATILE)
 
 
+def declare_number(node: Node, name: str, default: float | int, description: str) -> None:
+    """Declare a numeric parameter that takes an integer or a float on the command line (``:=5`` or
+    ``:=5.0``): its type and range are checked at configure with a clear error, never at start-up."""
+    node.declare_parameter(name, default, ParameterDescriptor(description=description, dynamic_typing=True))
+
+
 def declare_common(node: Node) -> None:
     """Declare the parameters every node of this project has."""
     node.declare_parameter("config_file", str(DEFAULT_SYSTEM_FILE))
-    node.declare_parameter("diagnostics_period_s", timing.DIAGNOSTICS_PERIOD_S)  # wall s between OK reports
-    node.declare_parameter("expected_recorders", 1)  # recorders every round topic must reach
-    node.declare_parameter("match_timeout_s", timing.MATCH_TIMEOUT_S)  # activation's wait for subscribers
+    declare_number(node, "diagnostics_period_s", timing.DIAGNOSTICS_PERIOD_S, "wall s between OK diagnostics")
+    declare_number(node, "expected_recorders", 1, "recorders every round topic must reach")
+    declare_number(node, "match_timeout_s", timing.MATCH_TIMEOUT_S, "s activation waits for the round's peers")
 
 
 def seconds_parameter(node: Node, name: str, positive: bool = False) -> float:
@@ -137,6 +144,22 @@ class Entities:
 
     def __len__(self) -> int:
         return len(self._made)
+
+
+class RejectionLog:
+    """Log the first rejected message on each topic (WARN) and count every one; the counts go into
+    diagnostics, so a stream of bad messages is reported once, not once per message or period."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self.counts: dict[str, int] = {}
+
+    def __call__(self, topic: str, reason: str) -> None:
+        n = self.counts.get(topic, 0)
+        self.counts[topic] = n + 1
+        if n == 0:
+            self.node.get_logger().warn(f"rejected: {topic}: {reason} (further rejections on this topic are "
+                                        f"counted in diagnostics)")
 
 
 def diagnostic(node: Node, level: int, message: str, values: dict[str, object]) -> DiagnosticArray:

@@ -26,6 +26,7 @@ from std_msgs.msg import Float64MultiArray
 from bess_msgs_py import topics
 from bess_msgs_py.errors import ConfigError, MessageRejected
 from bess_msgs_py.messages import BatteryReading, Setpoint
+from bess_msgs_py.protocol import BESS_MODES, OPTIMISED
 from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE, PLANT_MODELS, PLANT_MODES
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.plant import Plant
@@ -37,13 +38,25 @@ from grid_sim_node.ros.common import (
     WARN,
     DiagnosticsPublisher,
     Entities,
+    RejectionLog,
     choice_parameter,
     declare_common,
+    declare_number,
     integer_parameter,
     load_config,
     run_node,
+    seconds_parameter,
 )
-from grid_sim_node.rounds import CaseComplete, ClockTick, PeriodClosed, PlantRound, PlantRoundSettings, Rejected, Send
+from grid_sim_node.rounds import (
+    CaseComplete,
+    ClockTick,
+    DeadlineMissed,
+    PeriodClosed,
+    PlantRound,
+    PlantRoundSettings,
+    Rejected,
+    Send,
+)
 from grid_sim_node.scenario import case_injections
 from grid_sim_node.zones import build_zone_models
 
@@ -57,7 +70,9 @@ class GridSimNode(LifecycleNode):
         self.declare_parameter("case", "static")
         self.declare_parameter("mode", DISTRIBUTED)
         self.declare_parameter("plant_model", "lindistflow")
-        self.declare_parameter("periods", 0)  # 0 = the whole case
+        declare_number(self, "periods", 0, "periods to run (0 = the whole case)")
+        declare_number(self, "round_deadline_s", timing.ROUND_DEADLINE_S,
+                       "steady s a round waits for its setpoints before the missing BESS go to local fallback")
         self.entities = Entities(self)
         self.round: PlantRound | None = None
         self.active = False
@@ -70,6 +85,7 @@ class GridSimNode(LifecycleNode):
             mode = choice_parameter(self, "mode", PLANT_MODES)
             model = choice_parameter(self, "plant_model", PLANT_MODELS)
             periods = integer_parameter(self, "periods")
+            deadline_s = seconds_parameter(self, "round_deadline_s", positive=True)
             full = cfg.case_periods(case)
             if periods > full:
                 raise ConfigError("parameter", "periods", f"expected 0..{full} for case {case}, got {periods}")
@@ -80,7 +96,7 @@ class GridSimNode(LifecycleNode):
         self.n_periods = periods or full
         feeder = Feeder(cfg.buses)
         soc0 = cfg.static.soc_initial if case == "static" else cfg.day_soc_initial
-        settings = PlantRoundSettings.from_config(cfg, mode, self.n_periods)
+        settings = PlantRoundSettings.from_config(cfg, mode, self.n_periods, deadline_s)
         self.round = PlantRound(Plant(cfg, feeder, model, soc0), settings, lambda t: case_injections(cfg, case, t))
         self.neighbour_count = {m.bess_node: len(m.neighbour_zones) for m in build_zone_models(cfg, feeder)}
         e = self.entities
@@ -94,6 +110,8 @@ class GridSimNode(LifecycleNode):
                 self.pubs[topic] = e.publisher(msgtype, topic, ROUND_QOS)
             e.subscription(Float64MultiArray, topics.setpoint(b), lambda msg, b=b: self._on_setpoint(b, msg),
                            ROUND_QOS, raw=True)
+        e.timer(timing.DEADLINE_CHECK_S, self._check_deadline)
+        self.rejections = RejectionLog(self)
         self._start_timer = None
         self._pace_timer = None
         self._ready_since: float | None = None
@@ -162,7 +180,11 @@ class GridSimNode(LifecycleNode):
 
     def _next_period(self) -> None:
         if self.active and self.round is not None and not self.round.done and not self.round.open:
-            self._run(self.round.begin_period())
+            self._run(self.round.begin_period(time.monotonic()))
+
+    def _check_deadline(self) -> None:
+        if self.active and self.round is not None:
+            self._run(self.round.on_tick(time.monotonic()))
 
     def _on_setpoint(self, bess_node: int, msg: bytes) -> None:
         if self.round is None:
@@ -172,10 +194,10 @@ class GridSimNode(LifecycleNode):
             sp = Setpoint.from_msg(msg, topic)
         except MessageRejected as err:
             self.round.rejected += 1
-            self._run([Rejected(err.topic, err.reason)])
+            self.rejections(err.topic, err.reason)
             return
         if self.active or sp.iteration == 0:  # a hold is taken at any time after configure
-            self._run(self.round.on_setpoint(bess_node, sp))
+            self._run(self.round.on_setpoint(bess_node, sp, time.monotonic()))
 
     # --- actions -> DDS ----------------------------------------------------------------------------
     def _run(self, actions: list) -> None:
@@ -196,17 +218,23 @@ class GridSimNode(LifecycleNode):
                     self._next_period()
             elif isinstance(action, CaseComplete):
                 self._case_complete(action)
+            elif isinstance(action, DeadlineMissed):
+                self.diagnostics.publish(WARN, "round deadline missed: BESS to local volt-var fallback", {
+                    "period": action.period, "iteration": action.iteration, "bess_nodes": list(action.bess_nodes)})
             elif isinstance(action, Rejected):
-                self.get_logger().warn(f"rejected: {action.topic}: {action.reason}")
+                self.rejections(action.topic, action.reason)
 
     def _period_diagnostics(self, c: PeriodClosed) -> None:
         v = c.measurement.voltage_pu
-        level = OK if c.converged and not c.voltage_violations and not c.rejected_messages else WARN
+        degraded = any(m != OPTIMISED for m in c.bess_mode)
+        level = OK if c.converged and not c.voltage_violations and not degraded else WARN
         self.diagnostics.publish(level, "period done", {
             "period": c.period, "iterations": c.iterations, "converged": c.converged,
             "voltage_violations": c.voltage_violations, "v_max_pu": float(v.max()), "v_min_pu": float(v.min()),
             "plant_clipped_units": c.plant_clipped_units, "rejected_messages": c.rejected_messages,
-            "held_units": list(c.held_units)}, force=c.last)
+            "held_units": list(c.held_units),
+            "bess_mode": {b: BESS_MODES[m] for b, m in zip(self.cfg.bess.nodes, c.bess_mode, strict=True)},
+            "rejected_by_topic": dict(self.rejections.counts)}, force=c.last)
 
     def _case_complete(self, c: CaseComplete) -> None:
         if self._pace_timer is not None:

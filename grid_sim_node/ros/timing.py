@@ -10,13 +10,16 @@ from __future__ import annotations
 
 # defaults of node parameters (steady clock, s)
 MATCH_TIMEOUT_S = 20.0  # activation waits this long for the round's subscribers to match
-NEIGHBOUR_TIMEOUT_S = 5.0  # a zone passes over a neighbour silent for this long
+NEIGHBOUR_TIMEOUT_S = 1.0  # a zone passes over a neighbour silent for this long (below ROUND_DEADLINE_S)
+ROUND_DEADLINE_S = 2.0  # the plant closes a round without the setpoints still missing after this (fallback)
+PLANT_TIMEOUT_S = 10.0  # a controller that hears no measurement for this long reports the plant lost
 DIAGNOSTICS_PERIOD_S = 1.0  # at most one OK diagnostics report per this wall time (diagnostic_updater's 1 Hz)
 
 # fixed polling periods (steady clock, s)
 MATCH_POLL_S = 0.01  # how often activation re-checks matched subscribers
 STOP_POLL_S = 0.1  # how often a node process checks for SIGINT/SIGTERM
-NEIGHBOUR_CHECK_S = 0.2  # how often a zone controller checks its neighbour deadline
+NEIGHBOUR_CHECK_S = 0.05  # how often a controller checks its deadlines (neighbours, the plant's watchdog)
+DEADLINE_CHECK_S = 0.05  # how often the plant checks its round deadline
 START_CHECK_S = 0.05  # how often the plant checks that every round topic has its subscribers
 START_SETTLE_S = 0.5  # graph presence is not yet a DDS match everywhere: the plant waits this long more
 UNCONTROLLED_PACE_S = 0.005  # mode none: one period per tick (the recorder keeps up)
