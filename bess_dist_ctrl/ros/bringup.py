@@ -92,6 +92,8 @@ class Bringup:
             self.ns = "/" + self.ns
         self.cfg = load_system(args.config)
         self.procs: list[tuple[str, subprocess.Popen]] = []
+        self.running = False  # every node is active and the case is under way
+        self.reported_exits: set[str] = set()
         self.summaries: dict[int, PeriodSummary] = {}
         self.n_periods = args.periods or self.cfg.case_periods(args.case)
         # activation may itself wait match_timeout_s (as the nodes' parameter files set it) for its peers
@@ -136,9 +138,18 @@ class Bringup:
         renice(os.getpid(), RECORDER_NICE)
 
     def _check_children(self) -> None:
+        """The plant or the recorder exiting ends the run; a controller exiting once the case runs does not:
+        its BESS goes to local fallback at the next round deadline and the feeder carries on (a controller
+        restarted by its supervisor rejoins by itself)."""
         for name, proc in self.procs:
-            if proc.poll() is not None:
-                raise LaunchError(f"process {name} exited early with code {proc.returncode}")
+            if proc.poll() is None or name in self.reported_exits:
+                continue
+            if self.running and name not in ("grid_sim", "recorder"):
+                self.reported_exits.add(name)
+                print(f"bringup: {name} exited with code {proc.returncode} during the case; its BESS falls back "
+                      f"to local volt-var and the run goes on", file=sys.stderr)
+                continue
+            raise LaunchError(f"process {name} exited early with code {proc.returncode}")
 
     def _spin_until(self, node: Node, done, timeout_s: float, what: str) -> None:
         end = time.monotonic() + timeout_s
@@ -179,6 +190,7 @@ class Bringup:
             for name in managed:
                 self.change_state(node, name, Transition.TRANSITION_ACTIVATE)
             t_active = time.monotonic()
+            self.running = True
             self._lower_priority_of_non_round_processes()
             self._spin_until(node, lambda: len(self.summaries) >= self.n_periods, self.args.timeout,
                              "the last period summary")

@@ -1,0 +1,122 @@
+"""Faults over DDS, with real processes: a controller killed with SIGKILL and started again, bad parameters."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from ros_helpers import ROOT, Probe, read_bag, ros_env, start_bringup, wait_active
+
+from bess_dist_ctrl.ros.bringup import ZONE_MODULE, node_command
+from bess_msgs_py.messages import PeriodSummary
+from bess_msgs_py.protocol import FALLBACK, OPTIMISED
+
+CONFIGURE, ACTIVATE = 1, 3
+
+
+def _pid_of(node_name: str, domain_id: str) -> int:
+    """The pid of the process running ``node_name`` on ROS domain ``domain_id`` (Linux /proc)."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
+            environ = (entry / "environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if f"__node:={node_name}".encode() in cmdline and f"ROS_DOMAIN_ID={domain_id}".encode() in environ:
+            return int(entry.name)
+    raise AssertionError(f"no process runs {node_name} on domain {domain_id}")
+
+
+def test_a_controller_killed_with_sigkill_and_started_again_rejoins_and_the_feeder_never_stalls(cfg, tmp_path):
+    import shutil
+
+    from grid_sim_node.config import CONFIG_DIR
+
+    # every period runs its 30-iteration cap (~0.2 s): the case outlasts the kill, the restart and the rejoin
+    cfg_dir = tmp_path / "config"
+    shutil.copytree(CONFIG_DIR, cfg_dir, ignore=shutil.ignore_patterns("ros", "tools"))
+    system = cfg_dir / "system.yaml"
+    text = system.read_text().replace("max_iterations: 300", "max_iterations: 30")
+    system.write_text(text.replace("stop_voltage_change_pu: 1.0e-5", "stop_voltage_change_pu: 1.0e-12"))
+    env = ros_env()
+    bag = tmp_path / "kill"
+    periods = 150
+    proc = start_bringup(bag, "distributed", case="day", env=env,
+                         extra=["--periods", str(periods), "--config", str(system)])
+    probe = Probe(env)
+    fresh = None
+    try:
+        assert wait_active(probe, "/grid_sim"), "the plant never became active"
+        time.sleep(3.0)  # into the case
+        os.kill(_pid_of("bess_ctrl_21", env["ROS_DOMAIN_ID"]), signal.SIGKILL)
+        time.sleep(4.0)  # dead for a while: its BESS must fall back and the periods must go on
+        fresh = subprocess.Popen(node_command(ZONE_MODULE, "bess_ctrl_21", "", {"bess_node": 21, "config_file": system},
+                                              "controller.yaml"),
+                                 env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        # the dead process's service may still be in the graph (until its DDS lease runs out): a request sent
+        # before the new server is discovered reaches nobody, so give discovery a moment first
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end:
+            probe.spin(0.1)
+        ok = probe.change_state("/bess_ctrl_21", CONFIGURE, timeout_s=60.0)
+        if not ok or not probe.change_state("/bess_ctrl_21", ACTIVATE, timeout_s=60.0):
+            fresh.send_signal(signal.SIGINT)
+            raise AssertionError(f"the restarted controller could not join: {fresh.communicate(timeout=30)[1][-3000:]}")
+        _out, err = proc.communicate(timeout=240)
+    finally:
+        probe.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            proc.communicate(timeout=60)
+        if fresh is not None:
+            fresh.send_signal(signal.SIGINT)
+            fresh.wait(timeout=30)
+    assert "bess_ctrl_21 exited with code -9" in err, err[-3000:]
+    summaries = sorted((PeriodSummary.from_msg(m, "bag") for m in read_bag(bag)["/grid/period_summary"]),
+                       key=lambda s: s.period)
+    assert [s.period for s in summaries] == list(range(periods)), "periods missing: the feeder stalled"
+    z = cfg.bess.nodes.index(21)
+    modes = [int(s.bess_mode[z]) for s in summaries]
+    assert FALLBACK in modes, "the dead controller's BESS never went to local fallback"
+    last_fallback = max(t for t, m in enumerate(modes) if m == FALLBACK)
+    assert modes[-1] == OPTIMISED and last_fallback < periods - 1, modes  # it rejoined
+    assert all(m == OPTIMISED for m in modes[last_fallback + 1:])
+    for s in summaries:  # nothing beyond the ratings was ever applied
+        assert np.all(np.abs(s.p_applied_pu) <= cfg.bess.p_max_pu + 1e-9)
+        assert np.all(np.hypot(s.p_applied_pu, s.q_applied_pu) <= cfg.bess.s_max_pu + 1e-9)
+
+
+def test_bad_numeric_parameters_fail_configure_with_the_name_and_unique_default_names(cfg):
+    env = ros_env()
+    cmd_neg = [*node_command(ZONE_MODULE, "bess_ctrl_neg", "", {"bess_node": 9, "neighbour_timeout_s": -1},
+                             "controller.yaml")]
+    neg = subprocess.Popen(cmd_neg, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    plain = subprocess.Popen([sys.executable, "-m", "bess_dist_ctrl", "--ros-args", "-p", "bess_node:=16"], env=env,
+                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    probe = Probe(env)
+    try:
+        assert not probe.change_state("/bess_ctrl_neg", CONFIGURE)  # an int where seconds are due: no crash
+        end = time.monotonic() + 20
+        names: list[str] = []
+        while time.monotonic() < end and "bess_ctrl_16" not in names:
+            names = probe.node.get_node_names()
+            probe.spin()
+        assert "bess_ctrl_16" in names, names
+    finally:
+        probe.close()
+        for p in (neg, plain):
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    err = neg.stderr.read()
+    assert "neighbour_timeout_s" in err and "-1" in err, err[-2000:]
+    assert neg.returncode == 0  # configure failed cleanly; the process did not crash
