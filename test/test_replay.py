@@ -128,3 +128,39 @@ def test_loop_repeats_until_interrupted(bag):
         rclpy.shutdown()
     assert len(received) >= 3 and all(raw == summary for raw in received)
     assert proc.returncode == 0 and "Traceback" not in err
+
+
+def test_a_burst_at_a_high_rate_reaches_a_reliable_subscriber_whole(tmp_path, cfg):
+    """400 BatteryState messages of one BESS, replayed as fast as the bag allows, into a reliable
+    subscription of depth 1000: nothing is lost (the publisher keeps every sample until acknowledged)."""
+    from bagfixtures import write_day_bag
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    bag = tmp_path / "day_centralized"
+    n = 400
+    write_day_bag(bag, cfg, "centralized", n)
+    topic = "/bess/node_9/battery_state"
+    recording = load_recording(bag, (topic,))
+    assert len(recording.messages) == n
+    rclpy.init()
+    node = rclpy.create_node("replay_burst_listener")
+    got: list[bytes] = []
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.VOLATILE)
+    try:
+        node.create_subscription(message_class(recording.types[topic]), topic, got.append, qos, raw=True)
+        proc = start_replay(str(bag), "--rate", "1000", "--wait-for-subscribers", "15", "--topics", topic)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (len(got) < n or proc.poll() is None):
+            rclpy.spin_once(node, timeout_sec=0.01)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()
+    assert proc.returncode == 0, err
+    assert len(got) == n, f"{len(got)} of {n} arrived; replay said: {err[-1000:]}"
+    from rclpy.serialization import deserialize_message
+
+    cls = message_class(recording.types[topic])
+    assert [deserialize_message(raw, cls).percentage for raw in got] == [
+        deserialize_message(m.raw, cls).percentage for m in recording.messages]  # all of them, in order

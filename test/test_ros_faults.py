@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from ros_helpers import ROOT, Probe, read_bag, ros_env, start_bringup, wait_active
 
 from bess_dist_ctrl.ros.bringup import ZONE_MODULE, node_command
@@ -120,3 +121,41 @@ def test_bad_numeric_parameters_fail_configure_with_the_name_and_unique_default_
     err = neg.stderr.read()
     assert "neighbour_timeout_s" in err and "-1" in err, err[-2000:]
     assert neg.returncode == 0  # configure failed cleanly; the process did not crash
+
+
+def test_a_recorder_killed_with_sigkill_leaves_a_bag_the_recover_command_makes_readable(cfg, tmp_path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    env = ros_env()
+    bag = tmp_path / "killed"
+    proc = start_bringup(bag, "distributed", case="day", env=env)
+    probe = Probe(env)
+    try:
+        assert wait_active(probe, "/grid_sim"), "the plant never became active"
+        time.sleep(6.0)  # well past two flush intervals (recorder.yaml: flush_interval_s 2.0)
+        killed_at_ns = time.time_ns()
+        os.kill(_pid_of("recorder", env["ROS_DOMAIN_ID"]), signal.SIGKILL)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        probe.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            proc.communicate(timeout=60)
+    assert proc.returncode != 0 and "recorder exited early" in err, err[-2000:]
+    assert not (bag / "metadata.yaml").exists() and list(bag.glob("*.mcap"))
+    with pytest.raises(Exception):  # noqa: B017 - whatever rosbags raises: it cannot open the bag as it is
+        with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)):
+            pass
+    out = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.recover", str(bag)], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    recovered = bag.with_name(bag.name + "_recovered")
+    with AnyReader([recovered], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        stamps = [t for _, t, _ in reader.messages()]
+        topics_in = {c.topic for c in reader.connections}
+        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    assert "/grid/period_summary" in topics_in and len(stamps) > 1000
+    lost_s = (killed_at_ns - max(stamps)) * 1e-9
+    assert lost_s < 2.0 + 1.0, f"{lost_s:.1f} s of the run before the kill were lost"  # the flush bound
+    assert qos["/grid/period_summary"] and qos["/grid/period_summary"][0].depth == 1000  # the offered QoS kept

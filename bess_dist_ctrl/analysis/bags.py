@@ -260,3 +260,109 @@ def load_recording(path: Path | str, topics: Sequence[str] = ()) -> Recording:
 def _first_qos(conn: Any) -> Qos | None:
     profiles = getattr(getattr(conn, "ext", None), "offered_qos_profiles", None) or []
     return profiles[0] if profiles and isinstance(profiles[0], Qos) else None
+
+
+def flush(writer: Writer) -> bool:
+    """Close the MCAP chunk being filled and push it to the file, so that a SIGKILL loses only what came
+    after. True if anything was written. (rosbags closes a chunk by itself at 1 MiB; this reaches into its
+    MCAP writer, which has no public flush.)"""
+    storage = writer.storage
+    chunk = getattr(storage, "chunk", None)
+    if chunk is None or not chunk.bio.tell():
+        return False
+    storage.close_chunk()  # type: ignore[union-attr]
+    storage.bio.flush()  # type: ignore[union-attr]
+    return True
+
+
+@dataclass(frozen=True)
+class Recovered:
+    """What :func:`recover` found in a bag a killed recorder left behind."""
+
+    path: Path
+    messages: int
+    topics: int
+    truncated: bool  # the file ended inside a record (the tail after the last whole chunk is lost)
+
+
+def _qos_from_yaml(text: str) -> list[Qos]:
+    """The ``offered_qos_profiles`` of an MCAP channel (rosbag2's YAML form) as rosbags records."""
+    import yaml
+    from rosbags.interfaces import QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    def time(d: dict) -> QosTime:
+        return QosTime(sec=int(d.get("sec", 0)), nsec=int(d.get("nsec", 0)))
+
+    out = []
+    for p in yaml.safe_load(text) or []:
+        out.append(Qos(history=QosHistory[str(p["history"]).upper()], depth=int(p["depth"]),
+                       reliability=QosReliability[str(p["reliability"]).upper()],
+                       durability=QosDurability[str(p["durability"]).upper()], deadline=time(p["deadline"]),
+                       lifespan=time(p["lifespan"]), liveliness=QosLiveliness[str(p["liveliness"]).upper()],
+                       liveliness_lease_duration=time(p["liveliness_lease_duration"]),
+                       avoid_ros_namespace_conventions=bool(p["avoid_ros_namespace_conventions"])))
+    return out
+
+
+def recover(path: Path | str, out: Path | str) -> Recovered:
+    """Rewrite the readable part of a bag whose recorder was killed (an MCAP file without its summary and
+    without ``metadata.yaml``) as a complete bag at ``out``: every message of every whole chunk, with its
+    channel's topic, type and offered QoS. BagError if ``path`` holds no MCAP file or nothing readable."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    path, out = Path(path), Path(out)
+    files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
+    if not files or not files[0].is_file():
+        raise BagError(f"{path}: no MCAP file to recover")
+    schemas: dict[int, str] = {}
+    channels: dict[int, Channel] = {}
+    messages: list[Message] = []
+    truncated = False
+    for file in files:
+        with open(file, "rb") as f:
+            try:
+                for rec in StreamReader(f).records:
+                    if isinstance(rec, Schema):
+                        schemas[rec.id] = rec.name
+                    elif isinstance(rec, Channel):
+                        channels[rec.id] = rec
+                    elif isinstance(rec, Message):
+                        messages.append(rec)
+            except (McapError, *STORAGE_ERRORS):
+                truncated = True  # the file ends inside a chunk: everything before it is kept
+    if not messages:
+        raise BagError(f"{path}: no whole chunk of messages to recover")
+    writer = open_writer(out)
+    conns = {cid: writer.add_connection(ch.topic, schemas[ch.schema_id], typestore=TYPESTORE,
+                                        offered_qos_profiles=_qos_from_yaml(ch.metadata.get("offered_qos_profiles",
+                                                                                            "")))
+             for cid, ch in channels.items()}
+    for msg in sorted(messages, key=lambda m: m.log_time):
+        writer.write(conns[msg.channel_id], msg.log_time, msg.data)
+    writer.close()
+    return Recovered(out, len(messages), len(channels), truncated)
+
+
+def recover_main(argv: Sequence[str] | None = None) -> int:
+    """``python -m bess_dist_ctrl.recover BAG [--out DIR]``: make a killed recorder's bag readable."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m bess_dist_ctrl.recover", description=recover.__doc__.split(".")[0])
+    ap.add_argument("bag", type=Path, help="the bag directory the killed recorder left (no metadata.yaml)")
+    ap.add_argument("--out", type=Path, default=None, help="where to write the recovered bag (default BAG_recovered)")
+    args = ap.parse_args(argv)
+    out = args.out or args.bag.with_name(args.bag.name + "_recovered")
+    if out.exists():
+        print(f"recover: {out} exists already; not replacing it", file=sys.stderr)
+        return 2
+    try:
+        rec = recover(args.bag, out)
+    except BagError as err:
+        print(f"recover: {err}", file=sys.stderr)
+        return 2
+    tail = "; the file ended inside a chunk, which is lost" if rec.truncated else ""
+    print(f"recover: {rec.messages} messages on {rec.topics} topics written to {rec.path}{tail}")
+    return 0

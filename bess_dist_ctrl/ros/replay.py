@@ -26,6 +26,8 @@ from rosbags.interfaces import Qos
 from bess_dist_ctrl.analysis.bags import Recording, load_recording
 from bess_msgs_py.errors import BagError
 
+ACK_EVERY = 100  # a reliable topic waits for its subscribers' acknowledgements after this many messages
+ACK_TIMEOUT_S = 5.0  # how long such a wait may take before the topic is reported as not acknowledged, s
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 FALLBACK_DEPTH = 100
@@ -57,6 +59,17 @@ def to_rclpy_qos(qos: Qos | None) -> Any:
     return QoSProfile(history=history, depth=depth, reliability=reliability, durability=durability)
 
 
+def _flow_controlled(qos: Any) -> Any:
+    """The publisher side of a recorded profile: reliable topics keep every sample until it is acknowledged
+    (KEEP_ALL), so a burst at a high ``--rate`` waits for slow subscribers instead of overwriting samples."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    if qos.reliability != ReliabilityPolicy.RELIABLE:
+        return qos
+    return QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=qos.depth, reliability=qos.reliability,
+                      durability=qos.durability)
+
+
 def message_class(msgtype: str) -> type:
     """The rclpy message class of ``pkg/msg/Name`` (imported from ``pkg.msg``)."""
     package, kind, name = msgtype.split("/")
@@ -67,6 +80,8 @@ def play(recording: Recording, rate: float = 1.0, loop: bool = False, delay_s: f
          deserialize: bool = False, wait_subscribers_s: float = 0.0) -> int:
     """Publish the recording (forever with ``loop``); return the number of messages published."""
     import rclpy
+    from rclpy.duration import Duration
+    from rclpy.qos import ReliabilityPolicy
     from rclpy.serialization import deserialize_message
 
     from grid_sim_node.ros.common import unmatched
@@ -74,8 +89,11 @@ def play(recording: Recording, rate: float = 1.0, loop: bool = False, delay_s: f
     rclpy.init()
     node = rclpy.create_node("bag_replay")
     classes = {topic: message_class(t) for topic, t in recording.types.items()}
-    pubs = {topic: node.create_publisher(classes[topic], topic, to_rclpy_qos(recording.qos[topic]))
-            for topic in recording.types}
+    qos = {topic: to_rclpy_qos(recording.qos[topic]) for topic in recording.types}
+    pubs = {topic: node.create_publisher(classes[topic], topic, _flow_controlled(q)) for topic, q in qos.items()}
+    reliable = {topic for topic, q in qos.items() if q.reliability == ReliabilityPolicy.RELIABLE}
+    sent: dict[str, int] = dict.fromkeys(pubs, 0)
+    unacked: set[str] = set()
     clock_cls = message_class(CLOCK_TYPE)
     synth_clock = CLOCK_TYPE not in recording.types.values()  # a (remapped) clock is replayed as recorded
     clock_pub = node.create_publisher(clock_cls, CLOCK_TOPIC, to_rclpy_qos(None)) if synth_clock else None
@@ -100,9 +118,18 @@ def play(recording: Recording, rate: float = 1.0, loop: bool = False, delay_s: f
                 payload = deserialize_message(msg.raw, classes[msg.topic]) if deserialize else msg.raw
                 pubs[msg.topic].publish(payload)
                 count += 1
+                sent[msg.topic] += 1
+                if msg.topic in reliable and sent[msg.topic] % ACK_EVERY == 0:  # flow control on acknowledgements
+                    if not pubs[msg.topic].wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
+                        unacked.add(msg.topic)
             if not loop:
                 break
-        time.sleep(0.5)  # let reliable writers deliver their last samples before the node goes away
+        for topic in reliable:  # every reliable message acknowledged by every subscriber, or said
+            if not pubs[topic].wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
+                unacked.add(topic)
+        for topic in sorted(unacked):
+            print(f"warning: {topic}: some messages were not acknowledged by every subscriber within "
+                  f"{ACK_TIMEOUT_S:g} s (a subscriber too slow or gone)", file=sys.stderr)
     except KeyboardInterrupt:
         pass
     finally:

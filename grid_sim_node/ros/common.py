@@ -51,6 +51,11 @@ DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliabi
                              durability=DurabilityPolicy.VOLATILE)
 
 
+def offered_qos(topic: str) -> QoSProfile:
+    """The QoS this project's publishers offer on a relative topic of a feeder."""
+    return {topics.DIAGNOSTICS: DIAGNOSTICS_QOS, topics.CLOCK: CLOCK_QOS}.get(topic, ROUND_QOS)
+
+
 def declare_number(node: Node, name: str, default: float | int, description: str) -> None:
     """Declare a numeric parameter that takes an integer or a float on the command line (``:=5`` or
     ``:=5.0``): its type and range are checked at configure with a clear error, never at start-up."""

@@ -25,6 +25,7 @@ START_SETTLE_S = 0.5  # graph presence is not yet a DDS match everywhere: the pl
 UNCONTROLLED_PACE_S = 0.005  # mode none: one period per tick (the recorder keeps up)
 DISCOVERY_SCAN_S = 0.5  # how often the recorder scans the graph for new topics of the feeder
 FLUSH_TIMEOUT_S = 5.0  # at exit, how long a node waits for its reliable messages to be acknowledged
+BAG_FLUSH_S = 2.0  # default of the recorder's flush_interval_s: a SIGKILL loses at most this much of the run
 
 # bringup (wall clock, s)
 RECORDER_READY_TIMEOUT_S = 60.0  # the recorder's subscriptions must appear in the graph within this
