@@ -26,6 +26,8 @@ import numpy as np
 from bess_msgs_py.errors import MalformedCdrError
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
+TAG_LABEL = "mac:"  # a dimension label of an authentication tag (bess_msgs_py.auth)
+TAG_VARIABLE = 64  # its last 64 characters (the HMAC hex digest) change from message to message
 _U32 = struct.Struct("<I")
 _U32X2 = struct.Struct("<II")
 _HEADER = len(CDR_LE_HEADER)
@@ -55,6 +57,9 @@ class _Plan:
     data_offset: int
     data_pos: int
     n_data: int
+    # authentication tags (``mac:`` dims, :mod:`bess_msgs_py.auth`) differ in their last 64 label bytes
+    # from message to message: (dim index, label without them, start, end of those bytes in the prefix)
+    tags: tuple[tuple[int, str, int, int], ...] = ()
 
 
 # message length -> the plan of the last message of that length (a topic's layout rarely changes, and
@@ -68,23 +73,29 @@ def _pad(pos: int, align: int) -> int:
     return -pos % align
 
 
+def _dim_chunk(label: str, size: int, stride: int) -> bytes:
+    """One MultiArrayDimension: each starts 4-aligned and ends 4-aligned, so its bytes do not depend on
+    where it sits in the message."""
+    text = label.encode("utf-8") + b"\x00"
+    return _U32.pack(len(text)) + text + b"\x00" * _pad(len(text), 4) + _U32X2.pack(size, stride)
+
+
 @lru_cache(maxsize=256)
-def _prefix(dims: Dims, data_offset: int) -> bytes:
-    """Header + layout bytes for one dimension list (cached: a topic's layout rarely changes)."""
-    out = bytearray(CDR_LE_HEADER)
-    out += _U32.pack(len(dims))
-    for label, size, stride in dims:
-        text = label.encode("utf-8") + b"\x00"
-        out += _U32.pack(len(text)) + text
-        out += b"\x00" * _pad(len(out) - _HEADER, 4)
-        out += _U32X2.pack(size, stride)
-    out += _U32.pack(data_offset)
-    return bytes(out)
+def _dim_chunks(dims: Dims) -> bytes:
+    """The dimension list's bytes (cached: a topic's data layout rarely changes)."""
+    return b"".join(_dim_chunk(*d) for d in dims)
 
 
 def encode(dims: Dims, data: np.ndarray, data_offset: int = 0) -> bytes:
-    """Serialise a Float64MultiArray with ``dims`` = ((label, size, stride), ...) and float64 ``data``."""
-    prefix = _prefix(dims, data_offset)
+    """Serialise a Float64MultiArray with ``dims`` = ((label, size, stride), ...) and float64 ``data``.
+
+    Trailing authentication tags (``mac:`` labels, new in every message) are appended to the cached
+    bytes of the data dims rather than cached themselves."""
+    data_dims = without_tags(dims)
+    body = _dim_chunks(data_dims)
+    if len(data_dims) != len(dims):
+        body += b"".join(_dim_chunk(*d) for d in dims[len(data_dims):])
+    prefix = b"".join((CDR_LE_HEADER, _U32.pack(len(dims)), body, _U32.pack(data_offset)))
     values = np.ascontiguousarray(data, dtype="<f8")
     count = _U32.pack(len(values))
     pad = b"\x00" * _pad(len(prefix) - _HEADER + 4, 8) if len(values) else b""
@@ -95,10 +106,36 @@ def decode(raw: bytes | bytearray | memoryview) -> ArrayView:
     """Parse serialised Float64MultiArray bytes; raise :class:`MalformedCdrError` if they are not one."""
     raw = bytes(raw) if not isinstance(raw, bytes) else raw
     plan = _PLANS.get(len(raw))
-    if plan is not None and raw.startswith(plan.prefix):
-        return ArrayView(plan.dims, plan.data_offset,
+    if plan is not None and _same_prefix(raw, plan):
+        dims = plan.dims
+        if plan.tags:
+            dims = list(dims)
+            for index, head, start, end in plan.tags:
+                dims[index] = (head + raw[start:end].decode("ascii", "replace"), 0, 0)
+            dims = tuple(dims)
+        return ArrayView(dims, plan.data_offset,
                          np.frombuffer(raw, dtype="<f8", count=plan.n_data, offset=plan.data_pos))
     return _parse(raw)
+
+
+def without_tags(dims: Dims) -> Dims:
+    """The dims of the data blocks: the trailing authentication tags left out."""
+    n = len(dims)
+    while n and dims[n - 1][0].startswith(TAG_LABEL):
+        n -= 1
+    return dims if n == len(dims) else dims[:n]
+
+
+def _same_prefix(raw: bytes, plan: _Plan) -> bool:
+    """The bytes of ``raw`` before the data equal the plan's, outside the tags' variable bytes."""
+    if not plan.tags:
+        return raw.startswith(plan.prefix)
+    pos = 0
+    for _, _, start, end in plan.tags:
+        if raw[pos:start] != plan.prefix[pos:start]:
+            return False
+        pos = end
+    return raw[pos:len(plan.prefix)] == plan.prefix[pos:]
 
 
 def _parse(raw: bytes) -> ArrayView:
@@ -114,12 +151,16 @@ def _parse(raw: bytes) -> ArrayView:
         if n_dims > (len(buf) - pos) // 12:
             raise MalformedCdrError(f"{n_dims} dimensions do not fit in {len(buf)} bytes")
         dims = []
+        tags = []
         for _ in range(n_dims):
             (n_text,) = _U32.unpack_from(buf, pos)
             pos += 4
             if n_text < 1 or pos + n_text > len(buf) or buf[pos + n_text - 1] != 0:
                 raise MalformedCdrError("a dimension label is not a terminated string inside the message")
             label = bytes(buf[pos:pos + n_text - 1]).decode("utf-8")
+            if label.startswith(TAG_LABEL) and len(label) > TAG_VARIABLE:
+                end = pos + n_text - 1
+                tags.append((len(dims), label[:-TAG_VARIABLE], end - TAG_VARIABLE, end))
             pos += n_text
             pos += _pad(pos - _HEADER, 4)
             size, stride = _U32X2.unpack_from(buf, pos)
@@ -138,5 +179,5 @@ def _parse(raw: bytes) -> ArrayView:
     if pos + 8 * n_data == len(raw):
         if len(_PLANS) >= _MAX_PLANS:  # bounded whatever lengths arrive
             _PLANS.clear()
-        _PLANS[len(raw)] = _Plan(raw[:pos], tuple(dims), data_offset, pos, n_data)
+        _PLANS[len(raw)] = _Plan(raw[:pos], tuple(dims), data_offset, pos, n_data, tuple(tags))
     return ArrayView(tuple(dims), data_offset, data)

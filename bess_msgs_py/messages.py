@@ -82,7 +82,7 @@ def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> Label
     else:
         dims = tuple((d.label, int(d.size), int(d.stride)) for d in msg.layout.dim)
         data_offset, data = msg.layout.data_offset, np.asarray(msg.data, dtype=float)
-    plan = _block_plan(layout, dims, tuple(allow_inf))
+    plan = _block_plan(layout, cdr.without_tags(dims), tuple(allow_inf))
     if isinstance(plan, str):
         raise MessageRejected(topic, plan)
     slices, expected, must_be_finite = plan

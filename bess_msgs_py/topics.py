@@ -8,6 +8,17 @@ graph, remap it per feeder (``--ros-args -r /clock:=/feeder_a/clock``), which br
 
 from __future__ import annotations
 
+# node names (the default ones; the key files of bess_msgs_py.auth are named after them)
+PLANT_NODE = "grid_sim"
+CENTRAL_NODE = "central_ctrl"
+RECORDER_NODE = "recorder"
+
+
+def zone_node(bess_node: int) -> str:
+    """The name of the controller of BESS ``bess_node``."""
+    return f"bess_ctrl_{bess_node}"
+
+
 CLOCK = "/clock"
 DIAGNOSTICS = "diagnostics"
 BUS_VOLTAGE = "grid/bus_voltage"

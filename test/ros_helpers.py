@@ -127,3 +127,12 @@ def wait_active(probe: Probe, name: str, timeout_s: float = 60.0) -> bool:
                 return True
         probe.spin(0.02)
     return False
+
+
+def keystore(directory: Path) -> dict[str, object]:
+    """A fresh keystore for the feeder of config/system.yaml; the parameters that point a node at it."""
+    from bess_dist_ctrl.ros.keys import create
+    from grid_sim_node.config import load_system
+
+    run_id = create(directory, load_system())
+    return {"keystore": str(directory), "run_id": run_id}

@@ -8,7 +8,7 @@ import time
 from collections import Counter
 
 import numpy as np
-from ros_helpers import ROOT, Probe, ros_env
+from ros_helpers import ROOT, Probe, keystore, ros_env
 
 from bess_dist_ctrl.control.inprocess import run_static
 from bess_dist_ctrl.ros.bringup import CENTRAL_MODULE, PLANT_MODULE, ZONE_MODULE, node_command
@@ -48,18 +48,19 @@ def _wait_for(probe: Probe, done, timeout_s: float = 20.0) -> bool:
     return done()
 
 
-def test_configure_cleanup_configure_activate_runs_a_case_with_one_endpoint_per_topic(cfg):
+def test_configure_cleanup_configure_activate_runs_a_case_with_one_endpoint_per_topic(cfg, tmp_path):
     """configure -> cleanup -> configure -> activate on every node, then the static case, as if never cycled."""
     from std_msgs.msg import Float64MultiArray
 
     from grid_sim_node.ros.common import ROUND_QOS
 
     env = ros_env()
+    keys = keystore(tmp_path / "keys")
     names = [f"bess_ctrl_{b}" for b in cfg.bess.nodes]
-    procs = [subprocess.Popen(node_command(ZONE_MODULE, name, "", {"bess_node": b, "expected_recorders": 0},
+    procs = [subprocess.Popen(node_command(ZONE_MODULE, name, "", {"bess_node": b, "expected_recorders": 0, **keys},
                                            "controller.yaml"), env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE, text=True) for name, b in zip(names, cfg.bess.nodes, strict=True)]
-    procs.append(subprocess.Popen(node_command(PLANT_MODULE, "grid_sim", "", {"expected_recorders": 0},
+    procs.append(subprocess.Popen(node_command(PLANT_MODULE, "grid_sim", "", {"expected_recorders": 0, **keys},
                                                "grid_sim.yaml"), env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.PIPE, text=True))
     probe = Probe(env)
@@ -117,7 +118,8 @@ def test_configure_cleanup_configure_activate_runs_a_case_with_one_endpoint_per_
 
 def test_shutdown_works_from_unconfigured_and_from_inactive(cfg):
     env = ros_env()
-    procs = {name: subprocess.Popen(node_command(CENTRAL_MODULE, name, "", {"expected_recorders": 0},
+    procs = {name: subprocess.Popen(node_command(CENTRAL_MODULE, name, "", {"expected_recorders": 0,
+                                                                            "authentication": "false"},
                                                  "centralized.yaml"), env=env, cwd=ROOT,
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
              for name in ("central_a", "central_b")}

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_helpers import ROOT, Probe, read_bag, ros_env, start_bringup, wait_active
+from ros_helpers import ROOT, Probe, keystore, read_bag, ros_env, start_bringup, wait_active
 
 from bess_dist_ctrl.ros.bringup import ZONE_MODULE, node_command
 from bess_msgs_py.messages import PeriodSummary
@@ -49,8 +49,9 @@ def test_a_controller_killed_with_sigkill_and_started_again_rejoins_and_the_feed
     env = ros_env()
     bag = tmp_path / "kill"
     periods = 150
+    keys = keystore(tmp_path / "keys")
     proc = start_bringup(bag, "distributed", case="day", env=env,
-                         extra=["--periods", str(periods), "--config", str(system)])
+                         extra=["--periods", str(periods), "--config", str(system), "--keystore", keys["keystore"]])
     probe = Probe(env)
     fresh = None
     try:
@@ -58,7 +59,8 @@ def test_a_controller_killed_with_sigkill_and_started_again_rejoins_and_the_feed
         time.sleep(3.0)  # into the case
         os.kill(_pid_of("bess_ctrl_21", env["ROS_DOMAIN_ID"]), signal.SIGKILL)
         time.sleep(4.0)  # dead for a while: its BESS must fall back and the periods must go on
-        fresh = subprocess.Popen(node_command(ZONE_MODULE, "bess_ctrl_21", "", {"bess_node": 21, "config_file": system},
+        params = {"bess_node": 21, "config_file": system, **keys}
+        fresh = subprocess.Popen(node_command(ZONE_MODULE, "bess_ctrl_21", "", params,
                                               "controller.yaml"),
                                  env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         # the dead process's service may still be in the graph (until its DDS lease runs out): a request sent

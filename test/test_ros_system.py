@@ -119,7 +119,8 @@ def test_controller_subscribes_only_to_its_zone_and_neighbours_and_holds_safely(
     env = ros_env()
     # no plant, neighbours or recorder: the probe stands in for them (expected_recorders 0)
     good = subprocess.Popen(node_command("bess_dist_ctrl", "bess_ctrl_9", "",
-                                         {"bess_node": 9, "expected_recorders": 0, "match_timeout_s": 1.0},
+                                         {"bess_node": 9, "expected_recorders": 0, "match_timeout_s": 1.0,
+                                          "authentication": "false"},
                                          "controller.yaml"),
                             env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     bad = subprocess.Popen(node_command("bess_dist_ctrl", "bess_ctrl_bad", "", {"bess_node": 99}, "controller.yaml"),

@@ -22,6 +22,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -34,6 +35,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray
 
+from bess_dist_ctrl.ros.keys import create as create_keys
 from bess_msgs_py import topics
 from bess_msgs_py.errors import BessError, LaunchError
 from bess_msgs_py.messages import PeriodSummary
@@ -92,6 +94,16 @@ class Bringup:
             self.ns = "/" + self.ns
         self.cfg = load_system(args.config)
         self.procs: list[tuple[str, subprocess.Popen]] = []
+        # a fresh keystore per run (deleted at the end), so make demo needs no set-up and a bag of this
+        # run cannot be replayed into another
+        self.keystore: str | None = None  # the per-run keystore bringup made (and removes)
+        if not args.authentication:
+            self.auth_params: dict[str, object] = {"authentication": "false"}
+        elif args.keystore:  # the operator's keystore (python -m bess_dist_ctrl.keys create DIR)
+            self.auth_params = {"keystore": str(Path(args.keystore).resolve())}
+        else:
+            self.keystore = tempfile.mkdtemp(prefix="bess_keys_")
+            self.auth_params = {"keystore": self.keystore, "run_id": create_keys(self.keystore, self.cfg)}
         self.running = False  # every node is active and the case is under way
         self.reported_exits: set[str] = set()
         self.summaries: dict[int, PeriodSummary] = {}
@@ -102,7 +114,9 @@ class Bringup:
             for f in ("controller.yaml", "centralized.yaml")))
 
     def _spawn(self, module: str, name: str, params: dict[str, object], params_file: str) -> None:
-        base = {"config_file": self.args.config}
+        base: dict[str, object] = {"config_file": self.args.config}
+        if name != topics.RECORDER_NODE:
+            base.update(self.auth_params)
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         cmd = node_command(module, name, self.ns, {**base, **params}, params_file)
@@ -201,8 +215,11 @@ class Bringup:
         finally:
             codes = self.stop()
             node.destroy_node()
+            if self.keystore is not None:
+                shutil.rmtree(self.keystore, ignore_errors=True)
         iterations = [self.summaries[t].iterations for t in sorted(self.summaries)]
         return {"mode": self.args.mode, "case": self.args.case, "namespace": self.ns, "bag": str(self.args.bag),
+                "authentication": self.args.authentication,
                 "periods": len(self.summaries), "iterations_total": int(sum(iterations)),
                 "iterations_max": int(max(iterations, default=0)),
                 "startup_s": round(t_active - t0, 3), "run_s": round(t_done - t_active, 3), "exit_codes": codes}
@@ -239,6 +256,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--periods", type=int, default=0, help="run only the first N periods (0 = whole case)")
     ap.add_argument("--config", default=str(DEFAULT_SYSTEM_FILE))
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds to wait for the case to finish")
+    ap.add_argument("--keystore", default="", help="use this keystore (python -m bess_dist_ctrl.keys create DIR) "
+                    "instead of a fresh per-run one")
+    ap.add_argument("--no-authentication", dest="authentication", action="store_false",
+                    help="run without message authentication (reported as WARN by every node); default: a fresh "
+                         "per-run keystore")
     return ap.parse_args(argv)
 
 

@@ -30,6 +30,7 @@ from grid_sim_node.ros.common import (
     DiagnosticsPublisher,
     Entities,
     RejectionLog,
+    Wire,
     activate_when_matched,
     declare_common,
     declare_number,
@@ -44,7 +45,7 @@ class CentralControllerNode(LifecycleNode):
     """Managed centralised controller."""
 
     def __init__(self) -> None:
-        super().__init__("central_ctrl")
+        super().__init__(topics.CENTRAL_NODE)
         declare_common(self)
         declare_number(self, "plant_timeout_s", timing.PLANT_TIMEOUT_S,
                        "steady s without grid/state before the plant is reported lost (ERROR)")
@@ -68,6 +69,17 @@ class CentralControllerNode(LifecycleNode):
         self.round.plant_timeout_s = plant_timeout_s
         e.timer(timing.NEIGHBOUR_CHECK_S, lambda: self._run(self.round.on_tick(time.monotonic())))
         self.rejections = RejectionLog(self)
+        try:
+            self.wire = Wire(self, {topics.setpoint(b): [topics.PLANT_NODE] for b in cfg.bess.nodes},
+                             {topics.GRID_STATE: topics.PLANT_NODE})
+        except ConfigError as err:
+            self.get_logger().error(str(err))
+            self.entities.destroy()
+            self.round = None
+            return TransitionCallbackReturn.FAILURE
+        if not self.wire.authenticated:
+            self.diagnostics.publish(WARN, "authentication off: any node on the domain can steer this controller",
+                                     {"authentication": False}, force=True)
         self.valid_nodes, self.valid_bess = set(range(2, cfg.buses.n_nodes + 1)), set(cfg.bess.nodes)
         return TransitionCallbackReturn.SUCCESS
 
@@ -96,6 +108,7 @@ class CentralControllerNode(LifecycleNode):
         if self.round is None or not self.round.active:
             return
         try:
+            self.wire.check(topics.GRID_STATE, msg)
             st = GridState.from_msg(msg, topics.GRID_STATE, self.valid_nodes, self.valid_bess)
         except MessageRejected as err:
             self.round.rejected += 1
@@ -106,7 +119,7 @@ class CentralControllerNode(LifecycleNode):
     def _run(self, actions: list) -> None:
         for action in actions:
             if isinstance(action, Send):
-                self.pubs[action.topic].publish(action.message.to_cdr())
+                self.pubs[action.topic].publish(self.wire.encode(action.topic, action.message))
             elif isinstance(action, CentralReport):
                 level = WARN if action.elastic or action.clipped_units or action.rejected_messages else OK
                 self.diagnostics.publish(level, "period solved", {

@@ -42,6 +42,7 @@ from grid_sim_node.ros.common import (
     DiagnosticsPublisher,
     Entities,
     RejectionLog,
+    Wire,
     activate_when_matched,
     choice_parameter,
     declare_common,
@@ -89,6 +90,17 @@ class ZoneControllerNode(LifecycleNode):
                                cfg.control.stop_rule, timeout_s, active=False,
                                bounds=DualBounds.from_config(cfg, feeder), plant_timeout_s=plant_timeout_s)
         self.rejections = RejectionLog(self)
+        try:
+            neighbours = self.round.neighbours
+            self.wire = Wire(self, {topics.setpoint(bess_node): [topics.PLANT_NODE],
+                                    topics.multipliers(bess_node): [topics.zone_node(nb) for nb in neighbours]},
+                             {topics.zone_measurement(bess_node): topics.PLANT_NODE,
+                              **{topics.multipliers(nb): topics.zone_node(nb) for nb in neighbours}})
+        except ConfigError as err:
+            self.get_logger().error(str(err))
+            self.entities.destroy()
+            self.round = None
+            return TransitionCallbackReturn.FAILURE
         e = self.entities
         self.diagnostics = DiagnosticsPublisher(self, e)
         self.pubs = {t: e.publisher(Float64MultiArray, t, ROUND_QOS)
@@ -100,8 +112,11 @@ class ZoneControllerNode(LifecycleNode):
                            ROUND_QOS, raw=True)
         e.timer(timing.NEIGHBOUR_CHECK_S, lambda: self._run(self.round.on_tick(time.monotonic())))
         self.valid_nodes = set(range(1, cfg.buses.n_nodes + 1))
+        if not self.wire.authenticated:
+            self.diagnostics.publish(WARN, "authentication off: any node on the domain can steer this controller",
+                                     {"authentication": False}, force=True)
         self.get_logger().info(f"configured: BESS {bess_node}, zone nodes {model.node_numbers}, "
-                               f"neighbours {self.round.neighbours}")
+                               f"neighbours {self.round.neighbours}, authentication={self.wire.authenticated}")
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -137,8 +152,10 @@ class ZoneControllerNode(LifecycleNode):
     def _on_measurement(self, msg: bytes) -> None:
         if self.round is None or not self.round.active:
             return
+        topic = topics.zone_measurement(self.round.bess_node)
         try:
-            m = ZoneMeasurement.from_msg(msg, topics.zone_measurement(self.round.bess_node), self.valid_nodes)
+            self.wire.check(topic, msg)
+            m = ZoneMeasurement.from_msg(msg, topic, self.valid_nodes)
         except MessageRejected as err:
             self._rejected(err)
             return
@@ -147,8 +164,10 @@ class ZoneControllerNode(LifecycleNode):
     def _on_multipliers(self, neighbour: int, msg: bytes) -> None:
         if self.round is None:
             return
+        topic = topics.multipliers(neighbour)
         try:
-            mm = Multipliers.from_msg(msg, topics.multipliers(neighbour), self.valid_nodes)
+            self.wire.check(topic, msg)
+            mm = Multipliers.from_msg(msg, topic, self.valid_nodes)
         except MessageRejected as err:
             self._rejected(err)
             return
@@ -163,7 +182,7 @@ class ZoneControllerNode(LifecycleNode):
     def _run(self, actions: list) -> None:
         for action in actions:
             if isinstance(action, Send):
-                self.pubs[action.topic].publish(action.message.to_cdr())
+                self.pubs[action.topic].publish(self.wire.encode(action.topic, action.message))
             elif isinstance(action, ZonePeriodReport):
                 self._period_diagnostics(action)
             elif isinstance(action, NeighboursMissing):
@@ -196,7 +215,7 @@ def default_name(argv: list[str]) -> str:
         if arg in ("-p", "--param") and argv[i + 1].startswith("bess_node:="):
             value = argv[i + 1].split(":=", 1)[1]
             if value.isdigit():
-                return f"bess_ctrl_{value}"
+                return topics.zone_node(int(value))
     return "bess_ctrl"
 
 

@@ -33,6 +33,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from bess_msgs_py import topics
+from bess_msgs_py.auth import Authenticator
 from bess_msgs_py.errors import ConfigError
 from grid_sim_node.config import DEFAULT_SYSTEM_FILE, SystemConfig, load_system
 from grid_sim_node.ros import timing
@@ -65,6 +66,9 @@ def declare_number(node: Node, name: str, default: float | int, description: str
 def declare_common(node: Node) -> None:
     """Declare the parameters every node of this project has."""
     node.declare_parameter("config_file", str(DEFAULT_SYSTEM_FILE))
+    node.declare_parameter("authentication", True)  # HMAC tags on every packet that moves a battery
+    node.declare_parameter("keystore", "")  # directory of the per-node key files (bess_dist_ctrl.keys)
+    node.declare_parameter("run_id", "")  # the run the tags are bound to ("" = the keystore's)
     declare_number(node, "diagnostics_period_s", timing.DIAGNOSTICS_PERIOD_S, "wall s between OK diagnostics")
     declare_number(node, "expected_recorders", 1, "recorders every round topic must reach")
     declare_number(node, "match_timeout_s", timing.MATCH_TIMEOUT_S, "s activation waits for the round's peers")
@@ -103,6 +107,43 @@ def load_config(node: Node) -> SystemConfig:
     integer_parameter(node, "expected_recorders")
     path = node.get_parameter("config_file").get_parameter_value().string_value
     return load_system(path)
+
+
+class Wire:
+    """A node's side of the wire: signs what it sends to its peers and verifies what it receives from
+    them (:class:`bess_msgs_py.auth.Authenticator`), or, with ``authentication:=false``, neither."""
+
+    def __init__(self, node: Node, receivers: dict[str, list[str]], senders: dict[str, str]) -> None:
+        """``receivers``: relative topic -> the nodes its packets are for; ``senders``: relative topic ->
+        the node whose packets it carries. Topics in neither travel untagged."""
+        self.receivers, self.senders = receivers, senders
+        self.auth: Authenticator | None = None
+        if node.get_parameter("authentication").value is False:
+            return
+        if node.get_parameter("authentication").value is not True:
+            raise ConfigError("parameter", "authentication", "expected true or false")
+        directory = node.get_parameter("keystore").value
+        if not directory:
+            raise ConfigError("parameter", "keystore", "expected the keystore directory (python -m "
+                              "bess_dist_ctrl.keys create DIR), or authentication:=false to run without keys")
+        self.auth = Authenticator.load(directory, node.get_name(), str(node.get_parameter("run_id").value))
+        self.auth.require(sorted({r for rs in receivers.values() for r in rs} | set(senders.values())),
+                          str(directory))
+
+    @property
+    def authenticated(self) -> bool:
+        return self.auth is not None
+
+    def encode(self, topic: str, message: object) -> bytes:
+        """The bytes to publish: tagged for the topic's receivers, if any and if authenticating."""
+        if self.auth is None or topic not in self.receivers:
+            return message.to_cdr()  # type: ignore[attr-defined]
+        return self.auth.sign(topic, *message.dims_and_data(), self.receivers[topic])  # type: ignore[attr-defined]
+
+    def check(self, topic: str, raw: bytes) -> None:
+        """MessageRejected unless the packet carries a valid tag from the topic's sender (when authenticating)."""
+        if self.auth is not None and topic in self.senders:
+            self.auth.verify(topic, raw, self.senders[topic])
 
 
 def to_ros_message(message: object) -> object:

@@ -39,6 +39,7 @@ from grid_sim_node.ros.common import (
     DiagnosticsPublisher,
     Entities,
     RejectionLog,
+    Wire,
     choice_parameter,
     declare_common,
     declare_number,
@@ -65,7 +66,7 @@ class GridSimNode(LifecycleNode):
     """Managed plant node (``grid_sim``)."""
 
     def __init__(self) -> None:
-        super().__init__("grid_sim")
+        super().__init__(topics.PLANT_NODE)
         declare_common(self)
         self.declare_parameter("case", "static")
         self.declare_parameter("mode", DISTRIBUTED)
@@ -86,6 +87,13 @@ class GridSimNode(LifecycleNode):
             model = choice_parameter(self, "plant_model", PLANT_MODELS)
             periods = integer_parameter(self, "periods")
             deadline_s = seconds_parameter(self, "round_deadline_s", positive=True)
+            # who each tagged packet is for, and whose packets the setpoint topics carry, in this mode
+            receivers = ({topics.zone_measurement(b): [topics.zone_node(b)] for b in cfg.bess.nodes}
+                         if mode == DISTRIBUTED else {topics.GRID_STATE: [topics.CENTRAL_NODE]}
+                         if mode == CENTRALIZED else {})
+            senders = ({topics.setpoint(b): topics.CENTRAL_NODE if mode == CENTRALIZED else topics.zone_node(b)
+                        for b in cfg.bess.nodes} if mode != NONE else {})
+            self.wire = Wire(self, receivers, senders)
             full = cfg.case_periods(case)
             if periods > full:
                 raise ConfigError("parameter", "periods", f"expected 0..{full} for case {case}, got {periods}")
@@ -115,7 +123,11 @@ class GridSimNode(LifecycleNode):
         self._start_timer = None
         self._pace_timer = None
         self._ready_since: float | None = None
-        self.get_logger().info(f"configured: case={case} mode={mode} plant={model} periods={self.n_periods}")
+        if not self.wire.authenticated:
+            self.diagnostics.publish(WARN, "authentication off: any node on the domain can move the batteries",
+                                     {"authentication": False}, force=True)
+        self.get_logger().info(f"configured: case={case} mode={mode} plant={model} periods={self.n_periods} "
+                               f"authentication={self.wire.authenticated}")
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -191,6 +203,7 @@ class GridSimNode(LifecycleNode):
             return
         topic = topics.setpoint(bess_node)
         try:
+            self.wire.check(topic, msg)
             sp = Setpoint.from_msg(msg, topic)
         except MessageRejected as err:
             self.round.rejected += 1
@@ -207,7 +220,7 @@ class GridSimNode(LifecycleNode):
                 if isinstance(msg, BatteryReading):
                     self.pubs[action.topic].publish(_battery_state(msg))
                 else:
-                    self.pubs[action.topic].publish(msg.to_cdr())
+                    self.pubs[action.topic].publish(self.wire.encode(action.topic, msg))
             elif isinstance(action, ClockTick):
                 clock = ClockMsg()
                 clock.clock = _time_msg(action.stamp_s)
@@ -234,7 +247,8 @@ class GridSimNode(LifecycleNode):
             "plant_clipped_units": c.plant_clipped_units, "rejected_messages": c.rejected_messages,
             "held_units": list(c.held_units),
             "bess_mode": {b: BESS_MODES[m] for b, m in zip(self.cfg.bess.nodes, c.bess_mode, strict=True)},
-            "rejected_by_topic": dict(self.rejections.counts)}, force=c.last)
+            "rejected_by_topic": dict(self.rejections.counts), "authentication": self.wire.authenticated},
+            force=c.last)
 
     def _case_complete(self, c: CaseComplete) -> None:
         if self._pace_timer is not None:

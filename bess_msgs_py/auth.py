@@ -1,0 +1,155 @@
+"""Application-level message authentication: HMAC-SHA256 tags with a key per link (pure Python, no ROS).
+
+Every packet that can move a battery or steer another controller carries one tag per receiver as
+extra ``layout.dim`` entries of its ``Float64MultiArray`` (size 0, stride 0, after the data blocks),
+so the message stays the standard type every ROS tool decodes::
+
+    label = "mac:<receiver node>:<run id>:<64 hex digits>"
+
+The tag is HMAC-SHA256, under the key of the (sender, receiver) link, of the run id, the relative
+topic, the labels and sizes of the data blocks and the float64 data (which holds the (period,
+iteration) key and the stamp). A node holds only the keys of its own links
+(:mod:`bess_dist_ctrl.keys` writes one file per node), so it cannot forge another node's packets
+to a third node. HMAC gives integrity and origin, not confidentiality (docs/security.md). A packet
+from another run fails by its run id.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import os
+import stat
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from bess_msgs_py import cdr
+from bess_msgs_py.errors import ConfigError, MessageRejected
+
+TAG_PREFIX = cdr.TAG_LABEL
+TAG_HEX = cdr.TAG_VARIABLE  # HMAC-SHA256 as hex digits
+KEY_BYTES = 32
+KEYSTORE_SUFFIX = ".key.json"
+
+
+def keystore_file(directory: Path | str, node: str) -> Path:
+    """The key file of ``node`` in a keystore directory."""
+    return Path(directory) / f"{node}{KEYSTORE_SUFFIX}"
+
+
+@lru_cache(maxsize=512)
+def _layout_text(dims: cdr.Dims) -> bytes:
+    return "\x1f".join(f"{label}:{size}" for label, size, _ in dims).encode("utf-8")
+
+
+def _digest(key: bytes, run_id: str, topic: str, dims: cdr.Dims, data: np.ndarray | memoryview | bytes) -> str:
+    mac = hmac.new(key, run_id.encode("utf-8"), hashlib.sha256)
+    mac.update(b"\x00" + topic.encode("utf-8") + b"\x00")
+    mac.update(_layout_text(dims))
+    mac.update(b"\x00")
+    mac.update(data.tobytes() if isinstance(data, np.ndarray) else data)
+    return mac.hexdigest()
+
+
+def split_tags(dims: cdr.Dims) -> tuple[cdr.Dims, dict[str, tuple[str, str]]]:
+    """The data dims and the tags ({receiver: (run id, hex)}) of a decoded message's dims."""
+    data_dims = cdr.without_tags(dims)
+    tags: dict[str, tuple[str, str]] = {}
+    for label, _, _ in dims[len(data_dims):]:
+        parts = label.split(":")
+        if len(parts) == 4:
+            tags[parts[1]] = (parts[2], parts[3])
+    return data_dims, tags
+
+
+@dataclass(frozen=True)
+class Authenticator:
+    """One node's keys: it signs what it sends and verifies what it receives."""
+
+    node: str
+    run_id: str
+    keys: dict[str, bytes]  # peer node -> key of the link
+
+    @classmethod
+    def load(cls, directory: Path | str, node: str, run_id: str = "") -> Authenticator:
+        """Read ``node``'s key file; refuse one that others can read, or that is missing or malformed.
+
+        ``run_id`` overrides the keystore's (a long-lived keystore used for several runs)."""
+        path = keystore_file(directory, node)
+        try:
+            mode = path.stat().st_mode
+            text = path.read_text()
+        except OSError as err:
+            raise ConfigError(path, "keystore", f"cannot read this node's key file: {err}") from err
+        if mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise ConfigError(path, "keystore", f"key file is readable by others (mode {stat.S_IMODE(mode):o}); "
+                              "expected 600 (chmod 600)")
+        try:
+            tree = json.loads(text)
+            keys = {peer: bytes.fromhex(hexkey) for peer, hexkey in tree["keys"].items()}
+            stored_run, stored_node = str(tree["run_id"]), str(tree["node"])
+        except (ValueError, KeyError, TypeError, AttributeError) as err:
+            raise ConfigError(path, "keystore", f"expected {{node, run_id, keys: {{peer: hex}}}}: {err}") from err
+        if stored_node != node:
+            raise ConfigError(path, "keystore.node", f"expected the keys of {node}, got {stored_node}")
+        if any(len(k) != KEY_BYTES for k in keys.values()):
+            raise ConfigError(path, "keystore.keys", f"expected {KEY_BYTES}-byte keys")
+        return cls(node, run_id or stored_run, keys)
+
+    def require(self, peers: list[str], where: str) -> None:
+        """ConfigError unless this node holds a key for every peer it talks to."""
+        missing = sorted(set(peers) - set(self.keys))
+        if missing:
+            raise ConfigError(where, "keystore", f"{self.node} has no key for its link(s) to {missing}")
+
+    def sign(self, topic: str, dims: cdr.Dims, data: np.ndarray, receivers: list[str] | tuple[str, ...]) -> bytes:
+        """The CDR bytes of the message with one tag per receiver."""
+        values = np.ascontiguousarray(data, dtype="<f8")
+        tags = tuple((f"{TAG_PREFIX}{r}:{self.run_id}:{_digest(self.keys[r], self.run_id, topic, dims, values)}",
+                      0, 0) for r in receivers)
+        return cdr.encode(dims + tags, values)
+
+    def verify(self, topic: str, raw: bytes, sender: str) -> None:
+        """Raise :class:`MessageRejected` unless ``raw`` carries this node's tag from ``sender`` for this run."""
+        try:
+            view = cdr.decode(raw)
+        except cdr.MalformedCdrError as err:
+            raise MessageRejected(topic, f"not a serialised Float64MultiArray: {err}") from err
+        dims, tags = split_tags(view.dims)
+        tag = tags.get(self.node)
+        if tag is None:
+            raise MessageRejected(topic, f"unauthenticated: no tag for {self.node}")
+        run_id, hexdigest = tag
+        if run_id != self.run_id:
+            raise MessageRejected(topic, f"from run {run_id}, not this run ({self.run_id}): replayed or stale")
+        key = self.keys.get(sender)
+        if key is None:
+            raise MessageRejected(topic, f"no key for the link {sender} -> {self.node}")
+        if not hmac.compare_digest(_digest(key, run_id, topic, dims, view.data), hexdigest):
+            raise MessageRejected(topic, f"tag does not verify: not from {sender}, or altered on the way")
+
+
+def create_keystore(directory: Path | str, links: list[tuple[str, str]], run_id: str | None = None) -> str:
+    """Write one key file per node (mode 600, the directory 700) with a fresh random key per link.
+
+    ``links`` are (node, node) pairs that talk to each other; returns the run id written into the files."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    os.chmod(directory, 0o700)
+    run_id = run_id or os.urandom(8).hex()
+    keys: dict[str, dict[str, str]] = {}
+    for a, b in links:
+        k = os.urandom(KEY_BYTES).hex()
+        keys.setdefault(a, {})[b] = k
+        keys.setdefault(b, {})[a] = k
+    for node, peers in keys.items():
+        path = keystore_file(directory, node)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            json.dump({"node": node, "run_id": run_id, "keys": peers}, f)
+        os.chmod(path, 0o600)
+    return run_id
