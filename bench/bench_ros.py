@@ -1,6 +1,7 @@
 """Benchmark of the ROS 2 system as real processes (localhost, its own ROS_DOMAIN_ID).
 
-Prints: the static distributed case after start-up (period 0 to the end, as the plant measured it), the
+Prints: the MAC cost per message and the 24-hour run with and without authentication, the static
+distributed case after start-up (period 0 to the end, as the plant measured it), the
 24-hour distributed run time, the
 mean wall time of one dual-ascent iteration over DDS (plant -> 7 controllers -> multipliers ->
 setpoints -> plant) minus the in-process time of the same iteration (the DDS round-trip
@@ -39,6 +40,29 @@ def plant_case_seconds(bag: Path) -> float:
     raise RuntimeError(f"{bag}: no 'case complete' diagnostic from the plant")
 
 
+def mac_cost_us(n: int = 20000) -> dict[str, float]:
+    """CPU per message of signing (one tag) and verifying, against building the untagged bytes, in us."""
+    from bess_msgs_py.auth import Authenticator, create_keystore
+    from bess_msgs_py.messages import Setpoint
+
+    directory = tempfile.mkdtemp(prefix="bench_keys_")
+    create_keystore(directory, [("grid_sim", "bess_ctrl_9")])
+    zone, plant = Authenticator.load(directory, "bess_ctrl_9"), Authenticator.load(directory, "grid_sim")
+    msgs = [Setpoint(3, i, 1.0, 0.1, -0.05, 1e-6, 1e-4) for i in range(n)]
+    t0 = time.perf_counter()
+    for m in msgs:
+        m.to_cdr()
+    t1 = time.perf_counter()
+    raws = [zone.sign("bess/node_9/setpoint", *m.dims_and_data(), ["grid_sim"]) for m in msgs]
+    t2 = time.perf_counter()
+    for raw in raws:
+        plant.verify("bess/node_9/setpoint", raw, "bess_ctrl_9")
+    t3 = time.perf_counter()
+    shutil.rmtree(directory)
+    return {"mac_plain_encode_us": round(1e6 * (t1 - t0) / n, 2), "mac_signed_encode_us": round(1e6 * (t2 - t1) / n, 2),
+            "mac_verify_us": round(1e6 * (t3 - t2) / n, 2)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--periods", type=int, default=1440, help="periods of the day case (1440 = 24 h)")
@@ -59,6 +83,8 @@ def main() -> int:
 
     day = run_bringup(out / "day_distributed", "distributed", case="day", env=env,
                       extra=["--periods", str(args.periods)], timeout_s=7200)
+    day_plain = run_bringup(out / "day_distributed_no_auth", "distributed", case="day", env=env,
+                            extra=["--periods", str(args.periods), "--no-authentication"], timeout_s=7200)
     ref_day = run_day(cfg, "distributed", periods=args.periods)
     msgs = read_bag(out / "day_distributed")
     summaries = sorted((PeriodSummary.from_msg(m, "bag") for m in msgs["/grid/period_summary"]),
@@ -72,6 +98,9 @@ def main() -> int:
         "static_iterations": static["iterations_total"],
         "day_periods": day["periods"], "day_distributed_s": day["run_s"], "day_iterations": day["iterations_total"],
         "day_in_process_s": round(ref_day.seconds, 3),
+        "day_without_authentication_s": day_plain["run_s"],
+        "authentication_overhead": round(day["run_s"] / day_plain["run_s"] - 1.0, 4),
+        **mac_cost_us(),
         "iteration_ros_ms": round(per_iter_ros_ms, 3), "iteration_in_process_ms": round(per_iter_local_ms, 3),
         "dds_round_trip_ms": round(per_iter_ros_ms - per_iter_local_ms, 3),
         "day_max_abs_p_diff_pu": float(np.max(np.abs(p - ref_day.p_pu))),

@@ -16,7 +16,6 @@ from another run fails by its run id.
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import json
 import os
@@ -41,18 +40,16 @@ def keystore_file(directory: Path | str, node: str) -> Path:
     return Path(directory) / f"{node}{KEYSTORE_SUFFIX}"
 
 
-@lru_cache(maxsize=512)
-def _layout_text(dims: cdr.Dims) -> bytes:
-    return "\x1f".join(f"{label}:{size}" for label, size, _ in dims).encode("utf-8")
+@lru_cache(maxsize=1024)
+def _header(run_id: str, topic: str, dims: cdr.Dims) -> bytes:
+    """What every tag of one run, topic and data layout covers before the data (cached)."""
+    layout = "\x1f".join(f"{label}:{size}" for label, size, _ in dims)
+    return b"\x00".join((run_id.encode("utf-8"), topic.encode("utf-8"), layout.encode("utf-8"), b""))
 
 
 def _digest(key: bytes, run_id: str, topic: str, dims: cdr.Dims, data: np.ndarray | memoryview | bytes) -> str:
-    mac = hmac.new(key, run_id.encode("utf-8"), hashlib.sha256)
-    mac.update(b"\x00" + topic.encode("utf-8") + b"\x00")
-    mac.update(_layout_text(dims))
-    mac.update(b"\x00")
-    mac.update(data.tobytes() if isinstance(data, np.ndarray) else data)
-    return mac.hexdigest()
+    payload = data.tobytes() if isinstance(data, np.ndarray) else bytes(data)
+    return hmac.digest(key, _header(run_id, topic, dims) + payload, "sha256").hex()
 
 
 def split_tags(dims: cdr.Dims) -> tuple[cdr.Dims, dict[str, tuple[str, str]]]:

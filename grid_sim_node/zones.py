@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bess_msgs_py import topics
 from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.numbering import ROOT_NODE, node_number, node_numbers, reduced_index
@@ -100,3 +101,15 @@ def cut_zones(feeder: Feeder, owner: np.ndarray, bess_nodes: tuple[int, ...] | l
             path_x=path_x[nodes],
         ))
     return models
+
+
+def feeder_links(cfg: SystemConfig) -> list[tuple[str, str]]:
+    """Every (node, node) pair of one feeder that exchanges authenticated packets."""
+    links = [(topics.PLANT_NODE, topics.zone_node(b)) for b in cfg.bess.nodes]
+    links.append((topics.PLANT_NODE, topics.CENTRAL_NODE))
+    for model in build_zone_models(cfg, Feeder(cfg.buses)):
+        for z in model.neighbour_zones:
+            nb = cfg.bess.nodes[z]
+            if model.bess_node < nb:
+                links.append((topics.zone_node(model.bess_node), topics.zone_node(nb)))
+    return links

@@ -154,7 +154,8 @@ def campaign(cfg):
 def test_fault_campaign_meets_every_goal(campaign):
     names = {r["name"] for r in campaign}
     assert {"controller_kill_restart", "plant_kill_restart", "neighbour_silent", "drop_10pct", "delay_50ms",
-            "duplicate_reorder", "future_packet", "absurd_values", "forged_hold", "lifecycle_cycle"} <= names
+            "duplicate_reorder", "future_packet", "absurd_values", "forged_hold", "lifecycle_cycle", "unsigned_packet",
+            "replayed_packet"} <= names
     for r in campaign:
         assert r["periods"] == 30 and not r["stalled"], r
         assert r["setpoints_beyond_ratings"] == 0, r
@@ -165,6 +166,7 @@ def test_fault_campaign_meets_every_goal(campaign):
     assert by["controller_kill_restart"]["deadlines_missed"] >= 1  # the fault did happen
     assert by["forged_hold"]["rejected"] >= 30 and by["absurd_values"]["rejected"] >= 60
     assert by["drop_10pct"]["fallback_bess_periods"] > 0
+    assert by["unsigned_packet"]["rejected"] >= 60 and by["replayed_packet"]["rejected"] >= 60  # 2 a period
 
 
 def test_fault_cli_prints_one_json_object(tmp_path):
@@ -189,3 +191,26 @@ def test_held_mode_is_reported_and_the_others_carry_on(cfg):
     assert [c.bess_mode[z] for c in closed] == [OPTIMISED, HELD, HELD]
     assert all(c.measurement.applied.p_pu[z] == 0.0 for c in closed[1:])
     assert closed[2].converged  # the other zones converge without it (its last multipliers stand in)
+
+
+def test_a_strangers_well_formed_setpoint_moves_a_battery_only_without_authentication(cfg):
+    """The same forged hold for BESS 25 (P = Q = 0 within the limits: exactly what its controller would
+    leave when stepping out, so no plausibility check can tell): it stops the battery for the rest of
+    the run when nothing is authenticated, and is rejected by the wire when every packet must carry
+    its link's tag."""
+    z = cfg.bess.nodes.index(25)
+
+    def forged(t: int, k: int, raw: bool):
+        sp = Setpoint(t, 0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return [(topics.setpoint(25), sp.to_cdr() if raw else sp, None)]
+
+    def applied_p(schedule) -> tuple[list[float], int]:
+        sim = faults.SimulatedFeeder(cfg, schedule, seed=1)
+        return [float(sim.run_period(t).measurement.applied.p_pu[z]) for t in range(3)], sim.rejected_extra
+
+    open_p, _ = applied_p(faults.Schedule(inject=lambda t, k: forged(t, k, raw=False)))
+    tagged_p, wire_rejected = applied_p(faults.Schedule(inject=lambda t, k: forged(t, k, raw=True),
+                                                        authenticated=True))
+    baseline_p, _ = applied_p(faults.Schedule())
+    assert open_p == [0.0, 0.0, 0.0] and min(baseline_p) < -0.1  # the stranger stopped the battery...
+    assert tagged_p == baseline_p and wire_rejected == 3  # ...not with authentication: exactly the undisturbed run

@@ -161,3 +161,61 @@ def test_a_recorder_killed_with_sigkill_leaves_a_bag_the_recover_command_makes_r
     lost_s = (killed_at_ns - max(stamps)) * 1e-9
     assert lost_s < 2.0 + 1.0, f"{lost_s:.1f} s of the run before the kill were lost"  # the flush bound
     assert qos["/grid/period_summary"] and qos["/grid/period_summary"][0].depth == 1000  # the offered QoS kept
+
+
+def test_forged_unsigned_replayed_and_impersonating_packets_over_dds_are_rejected_and_change_nothing(cfg, tmp_path):
+    from std_msgs.msg import Float64MultiArray
+
+    from bess_dist_ctrl.control.inprocess import run_day
+    from bess_dist_ctrl.ros.keys import create
+    from bess_msgs_py import topics
+    from bess_msgs_py.auth import Authenticator
+    from bess_msgs_py.messages import Multipliers, Setpoint
+    from grid_sim_node.ros.common import ROUND_QOS
+
+    env = ros_env()
+    keys = keystore(tmp_path / "keys")
+    earlier, stranger = tmp_path / "earlier", tmp_path / "stranger"
+    create(earlier, cfg)
+    create(stranger, cfg, run_id=keys["run_id"])
+    periods = 60
+    bag = tmp_path / "forged"
+    proc = start_bringup(bag, "distributed", case="day", env=env,
+                         extra=["--periods", str(periods), "--keystore", keys["keystore"]])
+    probe = Probe(env)
+    pubs = {t: probe.node.create_publisher(Float64MultiArray, "/" + t, ROUND_QOS)
+            for t in (topics.setpoint(25), topics.setpoint(27), topics.setpoint(33), topics.setpoint(21),
+                      topics.multipliers(21))}
+
+    def signed(directory, node, topic, message, receiver):
+        return Authenticator.load(directory, node).sign(topic, *message.dims_and_data(), [receiver])
+
+    try:
+        assert wait_active(probe, "/grid_sim"), "the plant never became active"
+        end = time.monotonic() + 60
+        while proc.poll() is None and time.monotonic() < end:
+            sp = Setpoint(0, 1, 0.0, 0.2, 0.05, 0.0, 0.0)
+            pubs[topics.setpoint(25)].publish(sp.to_cdr())  # unsigned
+            pubs[topics.setpoint(27)].publish(signed(stranger, "bess_ctrl_27", topics.setpoint(27), sp, "grid_sim"))
+            pubs[topics.setpoint(33)].publish(signed(earlier, "bess_ctrl_33", topics.setpoint(33), sp, "grid_sim"))
+            pubs[topics.setpoint(21)].publish(  # bess_ctrl_16 posing as 21, with its own genuine key
+                signed(keys["keystore"], "bess_ctrl_16", topics.setpoint(21), sp, "grid_sim"))
+            pubs[topics.multipliers(21)].publish(Multipliers(0, 1, 0.0, [19], np.full(1, 0.05), np.zeros(1)).to_cdr())
+            probe.spin(0.1)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        probe.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            proc.communicate(timeout=60)
+    assert proc.returncode == 0, err[-3000:]
+    for topic, reason in ((topics.setpoint(25), "no tag"), (topics.setpoint(27), "does not verify"),
+                          (topics.setpoint(33), "from run"), (topics.setpoint(21), "does not verify"),
+                          (topics.multipliers(21), "no tag")):
+        assert f"rejected: {topic}: " in err and reason in err.split(f"rejected: {topic}: ", 1)[1].splitlines()[0], (
+            topic, err[-3000:])
+    summaries = sorted((PeriodSummary.from_msg(m, "bag") for m in read_bag(bag)["/grid/period_summary"]),
+                       key=lambda s: s.period)
+    ref = run_day(cfg, "distributed", periods=periods)
+    np.testing.assert_array_equal([s.iterations for s in summaries], ref.iterations)
+    np.testing.assert_allclose(np.array([s.p_applied_pu for s in summaries]), ref.p_pu, rtol=0, atol=1e-12)

@@ -29,6 +29,7 @@ from rosbags.typesys import Stores, TypesysError, get_typestore
 from bess_msgs_py import topics
 from bess_msgs_py.errors import BagError
 from bess_msgs_py.layouts import META_LABEL, META_SIZE, LabelledArray
+from grid_sim_node.choices import STUDY_MODES
 
 SUMMARY = topics.PERIOD_SUMMARY
 BUS_VOLTAGE = topics.BUS_VOLTAGE
@@ -134,7 +135,7 @@ class RunData:
     @property
     def mode(self) -> str:
         """The control mode, guessed from the run name (``<case>_<mode>``)."""
-        for mode in ("paper_exact", "centralized", "distributed", "none"):
+        for mode in sorted(STUDY_MODES, key=len, reverse=True):  # paper_exact before the shorter names
             if mode in self.name or (mode == "centralized" and "central" in self.name):
                 return mode
         return "unknown"

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float64MultiArray
 
 from bess_dist_ctrl.control.rounds import CentralReport, CentralRound, PlantLost
@@ -28,11 +28,10 @@ from grid_sim_node.ros.common import (
     ROUND_QOS,
     WARN,
     DiagnosticsPublisher,
-    Entities,
+    ManagedNode,
     RejectionLog,
     Wire,
     activate_when_matched,
-    declare_common,
     declare_number,
     load_config,
     run_node,
@@ -41,15 +40,13 @@ from grid_sim_node.ros.common import (
 from grid_sim_node.rounds import Rejected, Send
 
 
-class CentralControllerNode(LifecycleNode):
+class CentralControllerNode(ManagedNode):
     """Managed centralised controller."""
 
     def __init__(self) -> None:
         super().__init__(topics.CENTRAL_NODE)
-        declare_common(self)
         declare_number(self, "plant_timeout_s", timing.PLANT_TIMEOUT_S,
                        "steady s without grid/state before the plant is reported lost (ERROR)")
-        self.entities = Entities(self)
         self.round: CentralRound | None = None
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -94,15 +91,6 @@ class CentralControllerNode(LifecycleNode):
         """Hold every BESS at P = Q = 0 (always within the limits) and stop answering."""
         self._run(self.round.deactivate(self.get_clock().now().nanoseconds * 1e-9))
         return TransitionCallbackReturn.SUCCESS
-
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Destroy what configure created."""
-        self.entities.destroy()
-        self.round = None
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        return self.on_cleanup(state)
 
     def _on_state(self, msg: bytes) -> None:
         if self.round is None or not self.round.active:

@@ -15,24 +15,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from bess_msgs_py import topics
 from bess_msgs_py.auth import create_keystore
 from bess_msgs_py.errors import BessError
 from grid_sim_node.config import DEFAULT_SYSTEM_FILE, SystemConfig, load_system
-from grid_sim_node.feeder import Feeder
-from grid_sim_node.zones import build_zone_models
-
-
-def feeder_links(cfg: SystemConfig) -> list[tuple[str, str]]:
-    """Every (node, node) pair of one feeder that exchanges authenticated packets."""
-    links = [(topics.PLANT_NODE, topics.zone_node(b)) for b in cfg.bess.nodes]
-    links.append((topics.PLANT_NODE, topics.CENTRAL_NODE))
-    for model in build_zone_models(cfg, Feeder(cfg.buses)):
-        for z in model.neighbour_zones:
-            nb = cfg.bess.nodes[z]
-            if model.bess_node < nb:
-                links.append((topics.zone_node(model.bess_node), topics.zone_node(nb)))
-    return links
+from grid_sim_node.zones import feeder_links
 
 
 def create(directory: Path | str, cfg: SystemConfig, run_id: str | None = None) -> str:

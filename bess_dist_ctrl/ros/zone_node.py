@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float64MultiArray
 
 from bess_dist_ctrl.control.inprocess import step_rule
@@ -40,12 +40,11 @@ from grid_sim_node.ros.common import (
     ROUND_QOS,
     WARN,
     DiagnosticsPublisher,
-    Entities,
+    ManagedNode,
     RejectionLog,
     Wire,
     activate_when_matched,
     choice_parameter,
-    declare_common,
     declare_number,
     integer_parameter,
     load_config,
@@ -56,19 +55,17 @@ from grid_sim_node.rounds import Rejected, Send
 from grid_sim_node.zones import build_zone_models
 
 
-class ZoneControllerNode(LifecycleNode):
+class ZoneControllerNode(ManagedNode):
     """Managed controller of one BESS zone."""
 
     def __init__(self, name: str = "bess_ctrl") -> None:
         super().__init__(name)
-        declare_common(self)
         declare_number(self, "bess_node", 0, "node number of this controller's BESS (required)")
         self.declare_parameter("mode", DISTRIBUTED)
         declare_number(self, "neighbour_timeout_s", timing.NEIGHBOUR_TIMEOUT_S,
                        "steady s before a silent neighbour's last packet stands in (below the plant's deadline)")
         declare_number(self, "plant_timeout_s", timing.PLANT_TIMEOUT_S,
                        "steady s without a measurement before the plant is reported lost (ERROR)")
-        self.entities = Entities(self)
         self.round: ZoneRound | None = None
 
     # --- lifecycle ---------------------------------------------------------------------------------
@@ -137,16 +134,10 @@ class ZoneControllerNode(LifecycleNode):
                                  {"p_setpoint_pu": hold.p_setpoint_pu, "q_setpoint_pu": hold.q_setpoint_pu})
         return TransitionCallbackReturn.SUCCESS
 
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Destroy what configure created; a later configure starts from a cold agent."""
-        self.entities.destroy()
-        self.round = None
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        if self.round is not None and self.round.period >= 0:
+    def last_words(self) -> None:
+        """The account of the period under way."""
+        if self.round.period >= 0:
             self._period_diagnostics(self.round.period_report(), force=True)
-        return self.on_cleanup(state)
 
     # --- DDS -> events -----------------------------------------------------------------------------
     def _on_measurement(self, msg: bytes) -> None:
@@ -204,8 +195,8 @@ class ZoneControllerNode(LifecycleNode):
 
     def close(self) -> None:
         """Last diagnostics on process exit."""
-        if self.round is not None and self.round.period >= 0:
-            self._period_diagnostics(self.round.period_report(), force=True)
+        if self.round is not None:
+            self.last_words()
 
 
 def default_name(argv: list[str]) -> str:

@@ -13,7 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from bess_dist_ctrl.studies.study import day_study, static_study
+from bess_dist_ctrl.studies.study import DAY_MODES, STATIC_MODES, day_study, static_study
+from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE
 from grid_sim_node.config import load_system
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,7 +27,7 @@ def main() -> int:
     print("== in-process static study", flush=True)
     static = static_study(cfg, "lindistflow", out / "static")
     (out / "static_summary.json").write_text(json.dumps(static, indent=2))
-    for name in ("no_control", "centralized", "distributed", "paper_exact"):
+    for name in STATIC_MODES:
         e = static[name]
         extra = f", {e['iterations']} iterations" if "iterations" in e else ""
         print(f"  {name:>12}: Ploss {e['ploss_pu']:.5f} p.u., ratio {e['ratio']:.3f}, "
@@ -34,15 +35,15 @@ def main() -> int:
     print("== in-process 24-hour study", flush=True)
     day = day_study(cfg, "lindistflow", out / "day", progress=sys.stderr.isatty())
     (out / "day_summary.json").write_text(json.dumps(day, indent=2))
-    for name in ("no_bess", "centralized", "distributed"):
+    for name in DAY_MODES:
         e = day[name]
         print(f"  {name:>12}: {e['energy_loss_mwh']:.4f} MWh lost, {e['overvoltage_minutes']:g} min > 1.05 p.u., "
               f"SoC {e['soc_min']:.2f}..{e['soc_max']:.2f}")
     bags = []
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    for case in ("static", "day"):
-        for mode in ("distributed", "centralized", "none"):
+    for case in CASES:
+        for mode in (DISTRIBUTED, CENTRALIZED, NONE):
             bag = ROOT / "bags" / f"{case}_{mode}"
             log = logs / f"{case}_{mode}.log"
             print(f"== ROS 2 run: {case} / {mode} -> {bag.relative_to(ROOT)} (node logs: {log.relative_to(ROOT)})",

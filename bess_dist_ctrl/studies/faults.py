@@ -24,16 +24,19 @@ import itertools
 import json
 import random
 import sys
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from bess_dist_ctrl.control.inprocess import zone_rounds
 from bess_dist_ctrl.control.rounds import ZoneRound
 from bess_msgs_py import topics
-from bess_msgs_py.errors import BessError
-from bess_msgs_py.messages import Multipliers, Setpoint
+from bess_msgs_py.auth import Authenticator, create_keystore
+from bess_msgs_py.errors import BessError, MessageRejected
+from bess_msgs_py.messages import Multipliers, Setpoint, ZoneMeasurement
 from bess_msgs_py.protocol import OPTIMISED
 from grid_sim_node.choices import DISTRIBUTED
 from grid_sim_node.config import SystemConfig, load_system
@@ -42,6 +45,7 @@ from grid_sim_node.limits import over_voltage, under_voltage
 from grid_sim_node.plant import Plant
 from grid_sim_node.rounds import PeriodClosed, PlantRound, PlantRoundSettings, Rejected, Send
 from grid_sim_node.scenario import period_injections
+from grid_sim_node.zones import feeder_links
 
 START_PERIOD = 690  # 11:30 with 60 s periods: the stretch contains the PV peak
 LATENCY_S = 0.001  # one message's trip through the simulated network, s
@@ -65,7 +69,8 @@ class Schedule:
     plant_down: tuple[int, float] | None = None  # (period, seconds the plant is away before it restarts)
     deactivate: tuple[int, int, int] | None = None  # (BESS node, deactivated at period, activated at period)
     inject: Callable[[int, int], list[tuple[str, object, int | None]]] | None = None  # (period, iteration) ->
-    # [(topic, message, receiving BESS node or None for the plant)]
+    # [(topic, message or CDR bytes, unused)]
+    authenticated: bool = False  # every round packet carries HMAC tags (bess_msgs_py.auth), checked on delivery
 
 
 @dataclass
@@ -104,7 +109,14 @@ class SimulatedFeeder:
         self._queue: list[tuple[float, int, str, object]] = []
         self._seq = itertools.count()
         self.outcome = Outcome("")
-        self.rejected_extra = 0  # rejections by machines that were later killed
+        self.rejected_extra = 0  # rejections by machines that were later killed, and by the wire
+        self.keystore: Path | None = None
+        self.auth: dict[str, Authenticator] = {}
+        if schedule.authenticated:  # one keystore for the run, one authenticator per node, as the nodes load them
+            self.keystore = Path(tempfile.mkdtemp(prefix="bess_faults_keys_"))
+            create_keystore(self.keystore, feeder_links(cfg))
+            nodes = [topics.PLANT_NODE, *(topics.zone_node(b) for b in cfg.bess.nodes)]
+            self.auth = {n: Authenticator.load(self.keystore, n) for n in nodes}
 
     def _new_plant_round(self) -> PlantRound:
         settings = PlantRoundSettings.from_config(self.cfg, DISTRIBUTED, None, ROUND_DEADLINE_S)
@@ -120,12 +132,13 @@ class SimulatedFeeder:
                     self.outcome.setpoints_beyond_ratings += 1
                 if a.topic == topics.multipliers(s.silent_multipliers or -1):
                     continue
+                payload = self._signed(a) if self.auth else a.message
                 copies = 1 + (self.rng.random() < s.duplicate)
                 for _ in range(copies):
                     if self.rng.random() < s.drop:
                         continue
                     at = self.now + LATENCY_S + s.delay_s + self.rng.uniform(0.0, s.reorder_s)
-                    heapq.heappush(self._queue, (at, next(self._seq), a.topic, a.message))
+                    heapq.heappush(self._queue, (at, next(self._seq), a.topic, payload))
             elif isinstance(a, PeriodClosed):
                 self._closed = a
             elif isinstance(a, Rejected):
@@ -137,22 +150,51 @@ class SimulatedFeeder:
         unit = self.cfg.bess.nodes.index(int(send.topic.split("_")[1].split("/")[0]))
         return self.plant.within_ratings(send.message.p_setpoint_pu, send.message.q_setpoint_pu, unit)
 
+    def _signed(self, send: Send) -> bytes | object:
+        """The wire form of a round packet: tagged by its sender for its receivers (as the nodes' Wire does)."""
+        if not (send.topic.endswith(("/setpoint", "/multipliers")) or send.topic.startswith("grid/zone_")):
+            return send.message  # not a round packet: travels untagged
+        bess = int(send.topic.split("_")[1].split("/")[0])
+        if send.topic.endswith("/setpoint"):
+            sender, receivers = topics.zone_node(bess), [topics.PLANT_NODE]
+        elif send.topic.endswith("/multipliers"):
+            sender, receivers = topics.zone_node(bess), [topics.zone_node(nb) for nb in self.neighbours_of[bess]]
+        else:
+            sender, receivers = topics.PLANT_NODE, [topics.zone_node(bess)]
+        return self.auth[sender].sign(send.topic, *send.message.dims_and_data(), receivers)
+
+    def _opened(self, topic: str, payload: object, receiver: str, sender: str, kind: type) -> object | None:
+        """The message a receiver acts on, or None if the wire rejects it (unauthenticated, forged, replayed)."""
+        if not self.auth:
+            return payload
+        try:
+            if not isinstance(payload, bytes):
+                raise MessageRejected(topic, "unauthenticated: not a tagged packet")
+            self.auth[receiver].verify(topic, payload, sender)
+            return kind.from_msg(payload, topic)
+        except MessageRejected:
+            self.rejected_extra += 1
+            return None
+
     def _deliver(self, topic: str, message: object) -> None:
         if topic.startswith("bess/node_") and topic.endswith("/setpoint"):
             bess = int(topic.split("_")[1].split("/")[0])
-            if self.plant_round is not None:
-                self._send(self.plant_round.on_setpoint(bess, message, self.now))
+            sp = self._opened(topic, message, topics.PLANT_NODE, topics.zone_node(bess), Setpoint)
+            if self.plant_round is not None and sp is not None:
+                self._send(self.plant_round.on_setpoint(bess, sp, self.now))
         elif topic.startswith("grid/zone_"):
             bess = int(topic.split("_")[1].split("/")[0])
             zone = self.zones.get(bess)
-            if zone is not None:
-                self._send(zone.on_measurement(message, self.now))
+            m = self._opened(topic, message, topics.zone_node(bess), topics.PLANT_NODE, ZoneMeasurement)
+            if zone is not None and m is not None:
+                self._send(zone.on_measurement(m, self.now))
         elif topic.endswith("/multipliers"):
             sender = int(topic.split("_")[1].split("/")[0])
             for nb in self.neighbours_of.get(sender, []):
                 zone = self.zones.get(nb)
-                if zone is not None:
-                    self._send(zone.on_multipliers(sender, message, self.now))
+                mm = self._opened(topic, message, topics.zone_node(nb), topics.zone_node(sender), Multipliers)
+                if zone is not None and mm is not None:
+                    self._send(zone.on_multipliers(sender, mm, self.now))
 
     def _tick(self) -> None:
         if self.plant_round is not None:
@@ -260,6 +302,28 @@ def _forged(cfg: SystemConfig, kind: str) -> Callable[[int, int], list[tuple[str
     return inject
 
 
+def _stranger_packets(cfg: SystemConfig, kind: str) -> Callable[[int, int], list[tuple[str, object, int | None]]]:
+    """Well-formed packets keyed to the round under way, either unsigned or signed with an earlier run's keys
+    (as if replayed from its bag): a setpoint driving BESS 25 hard and a neighbour packet to zone 16."""
+    earlier: dict[str, Authenticator] = {}
+    if kind == "replayed":
+        directory = Path(tempfile.mkdtemp(prefix="bess_faults_earlier_"))
+        create_keystore(directory, feeder_links(cfg))
+        earlier = {n: Authenticator.load(directory, n) for n in ("bess_ctrl_25", "bess_ctrl_21")}
+
+    def inject(t: int, k: int) -> list[tuple[str, object, int | None]]:
+        sp = Setpoint(t, k, 0.0, 0.2, 0.15, 0.0, 0.0)
+        mm = Multipliers(t, k + 1, 0.0, [19], np.full(1, 0.05), np.zeros(1))
+        if kind == "unsigned":
+            return [(topics.setpoint(25), sp.to_cdr(), None), (topics.multipliers(21), mm.to_cdr(), None)]
+        return [(topics.setpoint(25), earlier["bess_ctrl_25"].sign(topics.setpoint(25), *sp.dims_and_data(),
+                                                                    [topics.PLANT_NODE]), None),
+                (topics.multipliers(21), earlier["bess_ctrl_21"].sign(topics.multipliers(21), *mm.dims_and_data(),
+                                                                       [topics.zone_node(16)]), None)]
+
+    return inject
+
+
 def scenarios(cfg: SystemConfig, periods: int) -> dict[str, Schedule]:
     """The campaign's scenarios (``periods`` long); BESS 21 is adjacent to 25 on the IEEE 37 zones."""
     third = max(periods // 3, 1)
@@ -274,6 +338,8 @@ def scenarios(cfg: SystemConfig, periods: int) -> dict[str, Schedule]:
         "absurd_values": Schedule(inject=_forged(cfg, "absurd")),
         "forged_hold": Schedule(inject=_forged(cfg, "hold")),
         "lifecycle_cycle": Schedule(deactivate=(21, third, third + 2)),
+        "unsigned_packet": Schedule(inject=_stranger_packets(cfg, "unsigned"), authenticated=True),
+        "replayed_packet": Schedule(inject=_stranger_packets(cfg, "replayed"), authenticated=True),
     }
 
 

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from bess_dist_ctrl.control.inprocess import DayRun, PeriodOutcome, run_day, run_static
-from grid_sim_node.choices import PLANT_MODELS
+from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE, PAPER_EXACT, PLANT_MODELS
 from grid_sim_node.config import ConfigError, SystemConfig, load_system
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.limits import outside_band, over_voltage, under_voltage
@@ -24,9 +24,9 @@ from grid_sim_node.numbering import reduced_index
 from grid_sim_node.powerflow import distflow
 from grid_sim_node.scenario import static_injections
 
-STATIC_MODES = {"no_control": "none", "centralized": "centralized", "distributed": "distributed",
-                "paper_exact": "paper_exact"}
-DAY_MODES = {"no_bess": "none", "centralized": "centralized", "distributed": "distributed"}
+# JSON entry name -> study mode (grid_sim_node.choices)
+STATIC_MODES = {"no_control": NONE, CENTRALIZED: CENTRALIZED, DISTRIBUTED: DISTRIBUTED, PAPER_EXACT: PAPER_EXACT}
+DAY_MODES = {"no_bess": NONE, CENTRALIZED: CENTRALIZED, DISTRIBUTED: DISTRIBUTED}
 
 
 def _violation_fraction(cfg: SystemConfig, voltage: np.ndarray) -> float:
@@ -136,7 +136,7 @@ def _write_day_csv(cfg: SystemConfig, run: DayRun, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bess_dist_ctrl.study", description=__doc__.splitlines()[0])
-    parser.add_argument("case", choices=("static", "day"))
+    parser.add_argument("case", choices=CASES)
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object (the default)")
     parser.add_argument("--plant", choices=PLANT_MODELS, default="lindistflow")
     parser.add_argument("--config", type=Path, default=None, help="system.yaml to use (default: config/system.yaml)")

@@ -52,6 +52,33 @@ DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliabi
                              durability=DurabilityPolicy.VOLATILE)
 
 
+class ManagedNode(LifecycleNode):
+    """A managed node of this project, as in the ros2 lifecycle demos: configure creates its round machine
+    and every publisher, subscription and timer (in ``self.entities``); cleanup destroys exactly those,
+    so configure can run again; shutdown does the same from any state, after ``last_words()``."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name)
+        declare_common(self)
+        self.entities = Entities(self)
+        self.round: object | None = None
+
+    def on_cleanup(self, state: object) -> TransitionCallbackReturn:
+        """Destroy what configure created."""
+        self.entities.destroy()
+        self.round = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: object) -> TransitionCallbackReturn:
+        """Cleanup from any state, after the node's last report."""
+        if self.round is not None:
+            self.last_words()
+        return self.on_cleanup(state)
+
+    def last_words(self) -> None:
+        """What the node reports before it goes (nothing by default)."""
+
+
 def offered_qos(topic: str) -> QoSProfile:
     """The QoS this project's publishers offer on a relative topic of a feeder."""
     return {topics.DIAGNOSTICS: DIAGNOSTICS_QOS, topics.CLOCK: CLOCK_QOS}.get(topic, ROUND_QOS)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 
 from builtin_interfaces.msg import Time as TimeMsg
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import BatteryState
 from std_msgs.msg import Float64MultiArray
@@ -37,11 +37,10 @@ from grid_sim_node.ros.common import (
     ROUND_QOS,
     WARN,
     DiagnosticsPublisher,
-    Entities,
+    ManagedNode,
     RejectionLog,
     Wire,
     choice_parameter,
-    declare_common,
     declare_number,
     integer_parameter,
     load_config,
@@ -62,19 +61,17 @@ from grid_sim_node.scenario import case_injections
 from grid_sim_node.zones import build_zone_models
 
 
-class GridSimNode(LifecycleNode):
+class GridSimNode(ManagedNode):
     """Managed plant node (``grid_sim``)."""
 
     def __init__(self) -> None:
         super().__init__(topics.PLANT_NODE)
-        declare_common(self)
         self.declare_parameter("case", "static")
         self.declare_parameter("mode", DISTRIBUTED)
         self.declare_parameter("plant_model", "lindistflow")
         declare_number(self, "periods", 0, "periods to run (0 = the whole case)")
         declare_number(self, "round_deadline_s", timing.ROUND_DEADLINE_S,
                        "steady s a round waits for its setpoints before the missing BESS go to local fallback")
-        self.entities = Entities(self)
         self.round: PlantRound | None = None
         self.active = False
 
@@ -140,15 +137,8 @@ class GridSimNode(LifecycleNode):
         self.active = False
         return TransitionCallbackReturn.SUCCESS
 
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Destroy what configure created; a later configure starts a new case."""
-        self.entities.destroy()
-        self.round = None
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+    def last_words(self) -> None:
         self.active = False
-        return self.on_cleanup(state)
 
     # --- the case ----------------------------------------------------------------------------------
     def _round_topics_ready(self) -> bool:

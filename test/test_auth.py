@@ -1,0 +1,124 @@
+"""Message authentication: tags per link, keystores, and what is rejected."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bess_dist_ctrl.ros.keys import create
+from bess_msgs_py import cdr, topics
+from bess_msgs_py.auth import Authenticator, keystore_file
+from bess_msgs_py.errors import ConfigError, MessageRejected
+from bess_msgs_py.messages import Multipliers, Setpoint
+from grid_sim_node.zones import feeder_links
+
+SETPOINT_25 = topics.setpoint(25)
+
+
+@pytest.fixture()
+def keys(tmp_path, cfg):
+    directory = tmp_path / "keys"
+    run_id = create(directory, cfg)
+    return directory, run_id
+
+
+def _signed(auth: Authenticator, topic: str, message, receivers) -> bytes:
+    return auth.sign(topic, *message.dims_and_data(), receivers)
+
+
+def test_each_node_holds_only_the_keys_of_its_own_links(keys, cfg):
+    directory, _ = keys
+    links = feeder_links(cfg)
+    assert ("grid_sim", "bess_ctrl_25") in links and ("bess_ctrl_16", "bess_ctrl_21") in links
+    assert ("bess_ctrl_9", "bess_ctrl_33") not in links and ("bess_ctrl_33", "bess_ctrl_9") not in links
+    zone16 = Authenticator.load(directory, "bess_ctrl_16")
+    assert set(zone16.keys) == {"grid_sim", "bess_ctrl_10", "bess_ctrl_21"}
+    assert set(Authenticator.load(directory, "grid_sim").keys) == {f"bess_ctrl_{b}" for b in cfg.bess.nodes} | {
+        "central_ctrl"}
+    assert oct(keystore_file(directory, "grid_sim").stat().st_mode & 0o777) == "0o600"
+    assert oct(directory.stat().st_mode & 0o777) == "0o700"
+
+
+def test_a_genuine_tag_verifies_and_the_message_stays_a_standard_float64_multi_array(keys):
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    directory, _ = keys
+    zone, plant = Authenticator.load(directory, "bess_ctrl_25"), Authenticator.load(directory, "grid_sim")
+    sp = Setpoint(3, 4, 180.004, -0.2, 0.05, 1e-6, 2e-4)
+    raw = _signed(zone, SETPOINT_25, sp, ["grid_sim"])
+    plant.verify(SETPOINT_25, raw, "bess_ctrl_25")
+    assert Setpoint.from_msg(raw, SETPOINT_25) == sp  # the decoder leaves the tags out
+    msg = deserialize_message(raw, Float64MultiArray)  # any ROS tool reads it
+    assert msg.layout.dim[-1].label.startswith("mac:grid_sim:") and msg.layout.dim[-1].size == 0
+    # the CDR decoder's cache keeps each message's own tag
+    other = _signed(zone, SETPOINT_25, Setpoint(3, 5, 180.005, -0.2, 0.05, 1e-6, 2e-4), ["grid_sim"])
+    assert cdr.decode(raw).dims[-1] != cdr.decode(other).dims[-1]
+    plant.verify(SETPOINT_25, other, "bess_ctrl_25")
+    plant.verify(SETPOINT_25, raw, "bess_ctrl_25")
+
+
+def test_forged_unsigned_wrongly_keyed_replayed_and_impersonating_packets_are_rejected(keys, cfg, tmp_path):
+    directory, _ = keys
+    plant = Authenticator.load(directory, "grid_sim")
+    zone25 = Authenticator.load(directory, "bess_ctrl_25")
+    sp = Setpoint(3, 4, 180.004, 0.2, 0.0, 0.0, 0.0)
+    cases = {}
+    cases["unsigned"] = sp.to_cdr()
+    raw = bytearray(_signed(zone25, SETPOINT_25, sp, ["grid_sim"]))
+    raw[-8:] = np.float64(-0.2).tobytes()  # the last value (the residual) altered on the way
+    cases["altered"] = bytes(raw)
+    other_dir = tmp_path / "stranger"
+    create(other_dir, cfg, run_id=plant.run_id)  # a stranger's keys, even with the right run id
+    cases["wrongly keyed"] = _signed(Authenticator.load(other_dir, "bess_ctrl_25"), SETPOINT_25, sp, ["grid_sim"])
+    earlier = tmp_path / "earlier_run"
+    create(earlier, cfg)  # a packet recorded in an earlier run, with that run's keys
+    cases["replayed"] = _signed(Authenticator.load(earlier, "bess_ctrl_25"), SETPOINT_25, sp, ["grid_sim"])
+    # bess_ctrl_16 signs a setpoint for BESS 25 with its own link to the plant: it cannot pose as 25
+    cases["impersonating"] = _signed(Authenticator.load(directory, "bess_ctrl_16"), SETPOINT_25, sp, ["grid_sim"])
+    cases["other topic"] = _signed(zone25, topics.setpoint(27), sp, ["grid_sim"])  # moved to another topic
+    reasons = {}
+    for name, packet in cases.items():
+        with pytest.raises(MessageRejected) as err:
+            plant.verify(SETPOINT_25, packet, "bess_ctrl_25")
+        reasons[name] = err.value.reason
+    assert "no tag" in reasons["unsigned"] and "from run" in reasons["replayed"]
+    assert all("does not verify" in reasons[n] for n in ("altered", "wrongly keyed", "impersonating", "other topic"))
+    # neighbour packets likewise: 10 cannot forge 21's multipliers to 16
+    zone16 = Authenticator.load(directory, "bess_ctrl_16")
+    mm = Multipliers(3, 4, 0.0, [19], np.zeros(1), np.zeros(1))
+    forged = _signed(Authenticator.load(directory, "bess_ctrl_10"), topics.multipliers(21), mm, ["bess_ctrl_16"])
+    with pytest.raises(MessageRejected):
+        zone16.verify(topics.multipliers(21), forged, "bess_ctrl_21")
+    genuine = _signed(Authenticator.load(directory, "bess_ctrl_21"), topics.multipliers(21), mm, ["bess_ctrl_16"])
+    zone16.verify(topics.multipliers(21), genuine, "bess_ctrl_21")
+
+
+def test_a_key_file_others_can_read_or_a_missing_one_is_refused_naming_the_file(keys):
+    directory, _ = keys
+    path = keystore_file(directory, "grid_sim")
+    os.chmod(path, 0o644)
+    with pytest.raises(ConfigError) as err:
+        Authenticator.load(directory, "grid_sim")
+    assert str(path) in str(err.value) and "readable by others" in str(err.value)
+    with pytest.raises(ConfigError) as err:
+        Authenticator.load(directory, "bess_ctrl_99")
+    assert "bess_ctrl_99" in str(err.value)
+    zone = Authenticator.load(directory, "bess_ctrl_9")
+    with pytest.raises(ConfigError, match="no key"):
+        zone.require(["bess_ctrl_33"], str(directory))
+
+
+def test_keys_cli_creates_a_keystore_and_refuses_to_overwrite(tmp_path):
+    from ros_helpers import ROOT
+
+    out = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.keys", "create", str(tmp_path / "ks")], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and keystore_file(tmp_path / "ks", "grid_sim").is_file(), out.stderr
+    again = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.keys", "create", str(tmp_path / "ks")], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "not empty" in again.stderr
