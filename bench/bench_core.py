@@ -62,7 +62,9 @@ def synthetic(cfg: SystemConfig, n: int, iterations: int, zone_size: int = 25) -
     zones = {b: tuple(node_numbers(np.flatnonzero(owner == i))) for i, b in enumerate(bess)}
     syn = dataclasses.replace(fixed_iterations(cfg, iterations), buses=buses, bess=spec, zones=zones, pv_nodes=(),
                               source_voltage_pu=1.0)
-    return ModeRunner(syn, feeder, "distributed", "lindistflow", 0.5, lambda t: injections(syn, 0.0, 1.0))
+    # a fifth of the synthetic peak load: the 10,000-bus feeder at full load sags below 0.5 p.u. (LinDistFlow),
+    # which the zones reject as no distribution feeder's voltage
+    return ModeRunner(syn, feeder, "distributed", "lindistflow", 0.5, lambda t: injections(syn, 0.0, 0.2))
 
 
 def main() -> None:

@@ -62,10 +62,12 @@ class _Plan:
     tags: tuple[tuple[int, str, int, int], ...] = ()
 
 
-# message length -> the plan of the last message of that length (a topic's layout rarely changes, and
-# the length nearly identifies it); a hit still compares the whole prefix byte for byte
-_PLANS: dict[int, _Plan] = {}
-_MAX_PLANS = 256
+# message length -> the plans of the last few layouts of that length, newest first (a topic's layout
+# rarely changes, and the length nearly identifies it: several topics of one length differ by their
+# labels, e.g. their tags' receivers); a hit still compares the whole prefix byte for byte
+_PLANS: dict[int, list[_Plan]] = {}
+_MAX_PLANS = 256  # lengths
+_PLANS_PER_LENGTH = 8
 
 
 def _pad(pos: int, align: int) -> int:
@@ -105,8 +107,8 @@ def encode(dims: Dims, data: np.ndarray, data_offset: int = 0) -> bytes:
 def decode(raw: bytes | bytearray | memoryview) -> ArrayView:
     """Parse serialised Float64MultiArray bytes; raise :class:`MalformedCdrError` if they are not one."""
     raw = bytes(raw) if not isinstance(raw, bytes) else raw
-    plan = _PLANS.get(len(raw))
-    if plan is not None and _same_prefix(raw, plan):
+    plan = next((p for p in _PLANS.get(len(raw), ()) if _same_prefix(raw, p)), None)
+    if plan is not None:
         dims = plan.dims
         if plan.tags:
             dims = list(dims)
@@ -179,5 +181,7 @@ def _parse(raw: bytes) -> ArrayView:
     if pos + 8 * n_data == len(raw):
         if len(_PLANS) >= _MAX_PLANS:  # bounded whatever lengths arrive
             _PLANS.clear()
-        _PLANS[len(raw)] = _Plan(raw[:pos], tuple(dims), data_offset, pos, n_data, tuple(tags))
+        plans = _PLANS.setdefault(len(raw), [])
+        plans.insert(0, _Plan(raw[:pos], tuple(dims), data_offset, pos, n_data, tuple(tags)))
+        del plans[_PLANS_PER_LENGTH:]
     return ArrayView(tuple(dims), data_offset, data)
