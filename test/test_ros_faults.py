@@ -219,3 +219,29 @@ def test_forged_unsigned_replayed_and_impersonating_packets_over_dds_are_rejecte
     ref = run_day(cfg, "distributed", periods=periods)
     np.testing.assert_array_equal([s.iterations for s in summaries], ref.iterations)
     np.testing.assert_allclose(np.array([s.p_applied_pu for s in summaries]), ref.p_pu, rtol=0, atol=1e-12)
+
+
+def test_a_starved_machine_is_slow_but_no_deadline_fires_and_the_run_is_exact(cfg, tmp_path):
+    """A busy process on every core (at the same priority) while 30 periods of the day run: the round
+    deadlines must not mistake slowness for death (no BESS in fallback), and the result stays exact."""
+    from bess_dist_ctrl.control.inprocess import run_day
+    from bess_msgs_py.protocol import OPTIMISED as OPT
+
+    busy = [subprocess.Popen([sys.executable, "-c", "import time\nend = time.monotonic() + 240\n"
+                              "while time.monotonic() < end: pass"]) for _ in range(os.cpu_count() or 2)]
+    try:
+        env = ros_env()
+        bag = tmp_path / "starved"
+        proc = start_bringup(bag, "distributed", case="day", env=env, extra=["--periods", "30"])
+        _, err = proc.communicate(timeout=240)
+    finally:
+        for b in busy:
+            b.kill()
+            b.wait()
+    assert proc.returncode == 0, err[-3000:]
+    summaries = sorted((PeriodSummary.from_msg(m, "bag") for m in read_bag(bag)["/grid/period_summary"]),
+                       key=lambda s: s.period)
+    assert len(summaries) == 30
+    assert all(int(m) == OPT for s in summaries for m in s.bess_mode), "a deadline fired on a merely slow machine"
+    ref = run_day(cfg, "distributed", periods=30)
+    np.testing.assert_allclose(np.array([s.p_applied_pu for s in summaries]), ref.p_pu, rtol=0, atol=1e-12)
