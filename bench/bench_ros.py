@@ -67,6 +67,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--periods", type=int, default=1440, help="periods of the day case (1440 = 24 h)")
     ap.add_argument("--out", default="", help="keep the bags here (default: a temporary directory)")
+    ap.add_argument("--auth-first", action="store_true", help="run the authenticated day first (default: last)")
     args = ap.parse_args()
     cfg = load_system()
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_ros_"))
@@ -81,10 +82,14 @@ def main() -> int:
     per_iter_ros_ms = 1e3 * static_case_s / static["iterations_total"]
     per_iter_local_ms = 1e3 * in_process_s / ref_static.iterations
 
-    day = run_bringup(out / "day_distributed", "distributed", case="day", env=env,
-                      extra=["--periods", str(args.periods)], timeout_s=7200)
-    day_plain = run_bringup(out / "day_distributed_no_auth", "distributed", case="day", env=env,
-                            extra=["--periods", str(args.periods), "--no-authentication"], timeout_s=7200)
+    # both days in one run, in alternating order (--auth-first), so that a machine getting slower or
+    # faster during the run does not pass for the cost of authentication
+    runs = [("day_distributed_no_auth", ["--no-authentication"]), ("day_distributed", [])]
+    done = {}
+    for name, extra in (runs[::-1] if args.auth_first else runs):
+        done[name] = run_bringup(out / name, "distributed", case="day", env=env,
+                                 extra=["--periods", str(args.periods), *extra], timeout_s=7200)
+    day, day_plain = done["day_distributed"], done["day_distributed_no_auth"]
     ref_day = run_day(cfg, "distributed", periods=args.periods)
     msgs = read_bag(out / "day_distributed")
     summaries = sorted((PeriodSummary.from_msg(m, "bag") for m in msgs["/grid/period_summary"]),

@@ -10,11 +10,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from bess_dist_ctrl.analysis.figures import Figure
+from grid_sim_node.config import CONFIG_DIR
 
 
 def git_revision(repo: Path | None = None) -> str:
     """``git rev-parse HEAD`` of the project, or ``unknown`` outside a git checkout."""
-    repo = repo or Path(__file__).resolve().parents[1]
+    repo = repo or CONFIG_DIR.parent
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):

@@ -11,13 +11,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 from bess_dist_ctrl.studies.study import DAY_MODES, STATIC_MODES, day_study, static_study
 from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE
-from grid_sim_node.config import load_system
+from grid_sim_node.config import CONFIG_DIR, load_system
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = CONFIG_DIR.parent  # the checkout: bags/ and out/ live here
 
 
 def main() -> int:
