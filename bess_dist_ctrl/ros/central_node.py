@@ -74,9 +74,7 @@ class CentralControllerNode(ManagedNode):
             self.entities.destroy()
             self.round = None
             return TransitionCallbackReturn.FAILURE
-        if not self.wire.authenticated:
-            self.diagnostics.publish(WARN, "authentication off: any node on the domain can steer this controller",
-                                     {"authentication": False}, force=True)
+        self.report_authentication(self.wire, "steer this controller")
         self.valid_nodes, self.valid_bess = set(range(2, cfg.buses.n_nodes + 1)), set(cfg.bess.nodes)
         return TransitionCallbackReturn.SUCCESS
 

@@ -109,9 +109,7 @@ class ZoneControllerNode(ManagedNode):
                            ROUND_QOS, raw=True)
         e.timer(timing.NEIGHBOUR_CHECK_S, lambda: self._run(self.round.on_tick(time.monotonic())))
         self.valid_nodes = set(range(1, cfg.buses.n_nodes + 1))
-        if not self.wire.authenticated:
-            self.diagnostics.publish(WARN, "authentication off: any node on the domain can steer this controller",
-                                     {"authentication": False}, force=True)
+        self.report_authentication(self.wire, "steer this controller")
         self.get_logger().info(f"configured: BESS {bess_node}, zone nodes {model.node_numbers}, "
                                f"neighbours {self.round.neighbours}, authentication={self.wire.authenticated}")
         return TransitionCallbackReturn.SUCCESS

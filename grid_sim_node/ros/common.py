@@ -78,6 +78,12 @@ class ManagedNode(LifecycleNode):
     def last_words(self) -> None:
         """What the node reports before it goes (nothing by default)."""
 
+    def report_authentication(self, wire: Wire, exposure: str) -> None:
+        """A WARN, once at configure, when this node runs without message authentication."""
+        if not wire.authenticated:
+            self.diagnostics.publish(WARN, f"authentication off: any node on the domain can {exposure}",  # type: ignore[attr-defined]
+                                     {"authentication": False}, force=True)
+
 
 def offered_qos(topic: str) -> QoSProfile:
     """The QoS this project's publishers offer on a relative topic of a feeder."""

@@ -120,9 +120,7 @@ class GridSimNode(ManagedNode):
         self._start_timer = None
         self._pace_timer = None
         self._ready_since: float | None = None
-        if not self.wire.authenticated:
-            self.diagnostics.publish(WARN, "authentication off: any node on the domain can move the batteries",
-                                     {"authentication": False}, force=True)
+        self.report_authentication(self.wire, "move the batteries")
         self.get_logger().info(f"configured: case={case} mode={mode} plant={model} periods={self.n_periods} "
                                f"authentication={self.wire.authenticated}")
         return TransitionCallbackReturn.SUCCESS
