@@ -22,11 +22,13 @@ Step rules:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from bess_dist_ctrl.control.problem import PeriodProblem, period_problem
 from grid_sim_node.battery import power_bounds
+from grid_sim_node.config import SystemConfig
 from grid_sim_node.numbering import node_number
 from grid_sim_node.zones import ZoneModel
 
@@ -54,12 +56,9 @@ class StepRule:
 
 
 @dataclass(frozen=True)
-class ZonePeriodData:
-    """What an agent knows of one control period: its own nodes' base injections and its BESS."""
+class ZoneLimits:
+    """What a zone agent knows of its BESS and the band, for every period (the rest comes with the measurement)."""
 
-    p_base: np.ndarray  # (nz,) net injection (PV - load) at the zone's nodes, p.u.
-    q_base: np.ndarray
-    energy_puh: float  # BESS energy at the start of the period
     energy_ref_puh: float
     energy_min_puh: float
     energy_max_puh: float
@@ -69,6 +68,36 @@ class ZonePeriodData:
     v_upper: float
     k_weight: float
     period_h: float
+
+    @classmethod
+    def of(cls, model: ZoneModel, problem: PeriodProblem) -> ZoneLimits:
+        """The limits of zone ``model`` in a period problem (only that zone's entries are read)."""
+        z = model.zone_id
+        return cls(float(problem.energy_ref[z]), float(problem.energy_min[z]), float(problem.energy_max[z]),
+                   float(problem.p_max[z]), float(problem.q_max[z]), problem.v_lower, problem.v_upper,
+                   problem.k_weight, problem.period_h)
+
+    @classmethod
+    def from_config(cls, model: ZoneModel, cfg: SystemConfig) -> ZoneLimits:
+        """The limits of zone ``model`` of the feeder described by ``cfg``."""
+        m, k = cfg.buses.n_nodes - 1, len(cfg.bess.nodes)
+        return cls.of(model, period_problem(cfg, np.zeros(m), np.zeros(m), np.zeros(k)))
+
+    def period_data(self, p_base: np.ndarray, q_base: np.ndarray, energy_puh: float) -> ZonePeriodData:
+        """The agent's data of one period from its zone's base injections and its BESS energy."""
+        own = {f.name: getattr(self, f.name) for f in fields(ZoneLimits)}
+        return ZonePeriodData(**own, p_base=np.asarray(p_base, dtype=float), q_base=np.asarray(q_base, dtype=float),
+                              energy_puh=float(energy_puh))
+
+
+
+@dataclass(frozen=True)
+class ZonePeriodData(ZoneLimits):
+    """What an agent knows of one control period: its limits and its own nodes' base injections and BESS energy."""
+
+    p_base: np.ndarray  # (nz,) net injection (PV - load) at the zone's nodes, p.u.
+    q_base: np.ndarray
+    energy_puh: float  # BESS energy at the start of the period
 
 
 class _Block:

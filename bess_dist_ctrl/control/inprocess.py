@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bess_dist_ctrl.control.dual_ascent import ACCELERATED, PAPER_EXACT, StepRule, ZoneAgent
-from bess_dist_ctrl.control.rounds import CentralReport, CentralRound, DualBounds, ZoneLimits, ZoneRound
+from bess_dist_ctrl.control.dual_ascent import ACCELERATED, PAPER_EXACT, StepRule, ZoneAgent, ZoneLimits
+from bess_dist_ctrl.control.rounds import CentralReport, CentralRound, DualBounds, ZoneRound
 from bess_msgs_py import topics
 from bess_msgs_py.errors import ConfigError, ProtocolError
 from bess_msgs_py.messages import BusVoltage, Setpoint

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bess_dist_ctrl.control.central_qp import CentralizedSolver
-from bess_dist_ctrl.control.dual_ascent import StepRule, ZoneAgent, ZonePeriodData
+from bess_dist_ctrl.control.dual_ascent import StepRule, ZoneAgent, ZoneLimits, ZonePeriodData
 from bess_dist_ctrl.control.problem import PeriodProblem, period_problem
 from bess_msgs_py import topics
 from bess_msgs_py.errors import MessageRejected
@@ -124,43 +124,6 @@ class CentralReport:
     solve_ms: float
     clipped_units: int
     rejected_messages: int
-
-
-@dataclass(frozen=True)
-class ZoneLimits:
-    """What a zone agent knows of its BESS and the band, for every period (the rest comes with the measurement)."""
-
-    energy_ref_puh: float
-    energy_min_puh: float
-    energy_max_puh: float
-    p_max: float
-    q_max: float
-    v_lower: float
-    v_upper: float
-    k_weight: float
-    period_h: float
-
-    @classmethod
-    def of(cls, model: ZoneModel, problem: PeriodProblem) -> ZoneLimits:
-        """The limits of zone ``model`` in a period problem (only that zone's entries are read)."""
-        z = model.zone_id
-        return cls(float(problem.energy_ref[z]), float(problem.energy_min[z]), float(problem.energy_max[z]),
-                   float(problem.p_max[z]), float(problem.q_max[z]), problem.v_lower, problem.v_upper,
-                   problem.k_weight, problem.period_h)
-
-    @classmethod
-    def from_config(cls, model: ZoneModel, cfg: SystemConfig) -> ZoneLimits:
-        """The limits of zone ``model`` of the feeder described by ``cfg``."""
-        m, k = cfg.buses.n_nodes - 1, len(cfg.bess.nodes)
-        return cls.of(model, period_problem(cfg, np.zeros(m), np.zeros(m), np.zeros(k)))
-
-    def period_data(self, p_base: np.ndarray, q_base: np.ndarray, energy_puh: float) -> ZonePeriodData:
-        """The agent's data of one period from its zone's base injections and its BESS energy."""
-        return ZonePeriodData(p_base=np.asarray(p_base, dtype=float), q_base=np.asarray(q_base, dtype=float),
-                              energy_puh=float(energy_puh), energy_ref_puh=self.energy_ref_puh,
-                              energy_min_puh=self.energy_min_puh, energy_max_puh=self.energy_max_puh,
-                              p_max=self.p_max, q_max=self.q_max, v_lower=self.v_lower, v_upper=self.v_upper,
-                              k_weight=self.k_weight, period_h=self.period_h)
 
 
 def zone_period_data(model: ZoneModel, problem: PeriodProblem) -> ZonePeriodData:

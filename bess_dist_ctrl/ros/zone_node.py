@@ -19,12 +19,12 @@ import time
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float64MultiArray
 
+from bess_dist_ctrl.control.dual_ascent import ZoneLimits
 from bess_dist_ctrl.control.inprocess import step_rule
 from bess_dist_ctrl.control.rounds import (
     DualBounds,
     NeighboursMissing,
     PlantLost,
-    ZoneLimits,
     ZonePeriodReport,
     ZoneRound,
 )
