@@ -110,8 +110,9 @@ class Authenticator:
                       0, 0) for r in receivers)
         return cdr.encode(dims + tags, values)
 
-    def verify(self, topic: str, raw: bytes, sender: str) -> None:
-        """Raise :class:`MessageRejected` unless ``raw`` carries this node's tag from ``sender`` for this run."""
+    def verify(self, topic: str, raw: bytes, sender: str) -> cdr.ArrayView:
+        """Raise :class:`MessageRejected` unless ``raw`` carries this node's tag from ``sender`` for this run;
+        return the decoded bytes (the messages' ``from_msg`` take them, so a packet is decoded once)."""
         try:
             view = cdr.decode(raw)
         except cdr.MalformedCdrError as err:
@@ -128,6 +129,7 @@ class Authenticator:
             raise MessageRejected(topic, f"no key for the link {sender} -> {self.node}")
         if not hmac.compare_digest(_digest(key, run_id, topic, dims, view.data), hexdigest):
             raise MessageRejected(topic, f"tag does not verify: not from {sender}, or altered on the way")
+        return view
 
 
 def create_keystore(directory: Path | str, links: list[tuple[str, str]], run_id: str | None = None) -> str:

@@ -70,10 +70,12 @@ def _block_plan(layout: str, dims: cdr.Dims, allow_inf: tuple[str, ...]) -> tupl
 def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> LabelledArray:
     """Check a labelled array against ``layout`` and split it into blocks; raise :class:`MessageRejected`.
 
-    ``msg`` is a Float64MultiArray (rclpy or rosbags) or its serialised CDR bytes (``raw=True``
-    subscriptions).
+    ``msg`` is a Float64MultiArray (rclpy or rosbags), its serialised CDR bytes (``raw=True``
+    subscriptions), or those bytes already decoded (:class:`cdr.ArrayView`, as a tag check leaves them).
     """
-    if isinstance(msg, bytes | bytearray | memoryview):
+    if isinstance(msg, cdr.ArrayView):
+        dims, data_offset, data = msg.dims, msg.data_offset, msg.data
+    elif isinstance(msg, bytes | bytearray | memoryview):
         try:
             view = cdr.decode(msg)
         except MalformedCdrError as err:

@@ -94,8 +94,8 @@ class CentralControllerNode(ManagedNode):
         if self.round is None or not self.round.active:
             return
         try:
-            self.wire.check(topics.GRID_STATE, msg)
-            st = GridState.from_msg(msg, topics.GRID_STATE, self.valid_nodes, self.valid_bess)
+            st = GridState.from_msg(self.wire.check(topics.GRID_STATE, msg), topics.GRID_STATE, self.valid_nodes,
+                                    self.valid_bess)
         except MessageRejected as err:
             self.round.rejected += 1
             self.rejections(err.topic, err.reason)

@@ -143,8 +143,7 @@ class ZoneControllerNode(ManagedNode):
             return
         topic = topics.zone_measurement(self.round.bess_node)
         try:
-            self.wire.check(topic, msg)
-            m = ZoneMeasurement.from_msg(msg, topic, self.valid_nodes)
+            m = ZoneMeasurement.from_msg(self.wire.check(topic, msg), topic, self.valid_nodes)
         except MessageRejected as err:
             self._rejected(err)
             return
@@ -155,8 +154,7 @@ class ZoneControllerNode(ManagedNode):
             return
         topic = topics.multipliers(neighbour)
         try:
-            self.wire.check(topic, msg)
-            mm = Multipliers.from_msg(msg, topic, self.valid_nodes)
+            mm = Multipliers.from_msg(self.wire.check(topic, msg), topic, self.valid_nodes)
         except MessageRejected as err:
             self._rejected(err)
             return

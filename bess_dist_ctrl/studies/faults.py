@@ -170,8 +170,7 @@ class SimulatedFeeder:
         try:
             if not isinstance(payload, bytes):
                 raise MessageRejected(topic, "unauthenticated: not a tagged packet")
-            self.auth[receiver].verify(topic, payload, sender)
-            return kind.from_msg(payload, topic)
+            return kind.from_msg(self.auth[receiver].verify(topic, payload, sender), topic)
         except MessageRejected:
             self.rejected_extra += 1
             return None

@@ -173,10 +173,12 @@ class Wire:
             return message.to_cdr()  # type: ignore[attr-defined]
         return self.auth.sign(topic, *message.dims_and_data(), self.receivers[topic])  # type: ignore[attr-defined]
 
-    def check(self, topic: str, raw: bytes) -> None:
-        """MessageRejected unless the packet carries a valid tag from the topic's sender (when authenticating)."""
+    def check(self, topic: str, raw: bytes) -> bytes | object:
+        """MessageRejected unless the packet carries a valid tag from the topic's sender (when authenticating);
+        what to hand the message's ``from_msg``: the bytes as decoded by the check, or the bytes themselves."""
         if self.auth is not None and topic in self.senders:
-            self.auth.verify(topic, raw, self.senders[topic])
+            return self.auth.verify(topic, raw, self.senders[topic])
+        return raw
 
 
 def to_ros_message(message: object) -> object:

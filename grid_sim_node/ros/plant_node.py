@@ -191,8 +191,7 @@ class GridSimNode(ManagedNode):
             return
         topic = topics.setpoint(bess_node)
         try:
-            self.wire.check(topic, msg)
-            sp = Setpoint.from_msg(msg, topic)
+            sp = Setpoint.from_msg(self.wire.check(topic, msg), topic)
         except MessageRejected as err:
             self.round.rejected += 1
             self.rejections(err.topic, err.reason)
