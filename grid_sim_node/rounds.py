@@ -24,6 +24,12 @@ it back at once, a late one of the same period from the next round on. A hold (a
 ``(t, 0)``, P = Q = 0 through the limits) leaves its BESS at that setpoint and counts its controller
 as converged until it sends a regular setpoint again; a hold keyed to another period or with other
 values is rejected, and so is a setpoint beyond the converter ratings.
+
+Loss: a round still waiting ``resend_after_s`` after it opened (and again every ``resend_after_s``
+until its deadline) sends the messages that opened it once more, unchanged (same key, same values).
+Every controller answers a repeated message with what it sent for it before, so a lost measurement,
+multiplier packet or setpoint costs one resend interval instead of a deadline and a fallback, and
+the iterates stay those of a loss-free run. A repeat is idempotent: no state changes on either side.
 """
 
 from __future__ import annotations
@@ -120,17 +126,21 @@ class PlantRoundSettings:
     v_lower_pu: float
     v_upper_pu: float
     round_deadline_s: float = math.inf  # steady-clock wait for a round's setpoints before fallback, s
+    resend_after_s: float = math.inf  # steady-clock wait before a late round's opening messages go out again, s
 
     def __post_init__(self) -> None:
         if self.mode not in PLANT_MODES:
             raise ProtocolError(f"plant mode {self.mode!r} unknown; expected one of {PLANT_MODES}")
+        if not (self.resend_after_s > 0.0 and self.round_deadline_s > 0.0):
+            raise ProtocolError(f"resend_after_s {self.resend_after_s} and round_deadline_s {self.round_deadline_s} "
+                                "must be positive")
 
     @classmethod
     def from_config(cls, cfg: SystemConfig, mode: str, n_periods: int | None,
-                    round_deadline_s: float = math.inf) -> PlantRoundSettings:
+                    round_deadline_s: float = math.inf, resend_after_s: float = math.inf) -> PlantRoundSettings:
         """The settings of a feeder described by ``cfg``."""
         return cls(mode, tuple(cfg.bess.nodes), zone_node_numbers(cfg), cfg.buses.n_nodes, cfg.control.stop_rule,
-                   cfg.control.period_s, n_periods, cfg.v_lower_pu, cfg.v_upper_pu, round_deadline_s)
+                   cfg.control.period_s, n_periods, cfg.v_lower_pu, cfg.v_upper_pu, round_deadline_s, resend_after_s)
 
 
 class PlantRound:
@@ -160,6 +170,10 @@ class PlantRound:
         self._got: dict[int, Setpoint] = {}
         self._awaited: set[int] = set()  # BESS whose setpoint for the current round is still due
         self._opened_s = 0.0  # steady-clock time the current round opened
+        self._opening: list[Send] = []  # the messages that opened the current round (repeated while it is late)
+        self._repeats = 0  # repeats of the current round's opening so far
+        self.resent_rounds = 0  # rounds of the case whose opening went out more than once
+        self.duplicates = 0  # setpoints that arrived again, identical: ignored (not rejections)
         self._voltage = np.ones(settings.n_nodes)  # the last measured node voltages (fallback's input)
         self._last: tuple[np.ndarray, np.ndarray, PlantMeasurement] | None = None
 
@@ -179,9 +193,10 @@ class PlantRound:
         if mode == CENTRALIZED:
             self.iteration = 1
             self._new_round(now_s)
-            actions.append(Send(topics.GRID_STATE, GridState(t, 0, stamp, self._state_nodes, self.plant.p_base,
-                                                             self.plant.q_base, self.bess_nodes,
-                                                             self.plant.energy_puh.copy())))
+            self._opening = [Send(topics.GRID_STATE, GridState(t, 0, stamp, self._state_nodes, self.plant.p_base,
+                                                               self.plant.q_base, self.bess_nodes,
+                                                               self.plant.energy_puh.copy()))]
+            actions += self._opening
             actions += self._try_round(now_s)
         elif mode == DISTRIBUTED:
             self.iteration = 1
@@ -215,7 +230,10 @@ class PlantRound:
         if key != current:
             return self._reject(topic, f"ahead of the round: {key} while the plant is at {current}")
         if bess_node in self._got:
-            return self._reject(topic, f"duplicate setpoint for {key}")
+            if sp == self._got[bess_node]:  # the answer to a repeat, or the network's duplicate: nothing new
+                self.duplicates += 1
+                return []
+            return self._reject(topic, f"a second, different setpoint for {key}")
         self.held.pop(bess_node, None)
         self.fallback.discard(bess_node)
         self._got[bess_node] = sp
@@ -223,9 +241,17 @@ class PlantRound:
         return self._try_round(now_s)
 
     def on_tick(self, now_s: float) -> list[Action]:
-        """Deadline check: a round open longer than ``round_deadline_s`` closes with what it has."""
-        if not self.open or not self._awaited or now_s - self._opened_s <= self.settings.round_deadline_s:
+        """Deadline check: a round open longer than ``round_deadline_s`` closes with what it has; before that,
+        every ``resend_after_s`` its opening messages go out again."""
+        if not self.open or not self._awaited:
             return []
+        waited = now_s - self._opened_s
+        if waited <= self.settings.round_deadline_s:
+            if waited < (self._repeats + 1) * self.settings.resend_after_s:
+                return []
+            self._repeats += 1
+            self.resent_rounds += self._repeats == 1
+            return list(self._opening)
         missed = tuple(sorted(self._awaited))
         self.fallback.update(missed)
         self._fell_back.update(missed)
@@ -289,6 +315,7 @@ class PlantRound:
             actions.append(Send(topics.zone_measurement(b), ZoneMeasurement(
                 t, k, stamp, self.settings.zone_nodes[b], voltage[self._zone_voltage_index[b]], plant.p_base[idx],
                 plant.q_base[idx], float(plant.energy_puh[z]))))
+        self._opening = actions[:]  # what a late round repeats (not grid/bus_voltage: nobody answers it)
         actions.append(self._bus_voltage(k, stamp, measurement))
         return actions
 
@@ -340,6 +367,7 @@ class PlantRound:
         self._got = {}
         self._awaited = set(self.bess_nodes) - set(self.held) - self.fallback
         self._opened_s = now_s
+        self._repeats = 0
 
     def _reject(self, topic: str, reason: str) -> list[Action]:
         self.rejected += 1

@@ -165,7 +165,9 @@ def test_fault_campaign_meets_every_goal(campaign):
     assert by["controller_kill_restart"]["fallback_overvoltage_minutes"] > 0  # fallback alone would not hold 1.05
     assert by["controller_kill_restart"]["deadlines_missed"] >= 1  # the fault did happen
     assert by["forged_hold"]["rejected"] >= 30 and by["absurd_values"]["rejected"] >= 60
-    assert by["drop_10pct"]["fallback_bess_periods"] > 0
+    # a lost message costs a repeat of its round, not a deadline: the plant never needed the fallback
+    assert by["drop_10pct"]["resent_rounds"] > 30 and by["drop_10pct"]["deadlines_missed"] == 0
+    assert by["drop_10pct"]["fallback_bess_periods"] == 0 and by["drop_10pct"]["overvoltage_minutes"] == 0
     assert by["unsigned_packet"]["rejected"] >= 60 and by["replayed_packet"]["rejected"] >= 60  # 2 a period
 
 

@@ -151,8 +151,11 @@ def test_zone_rejects_foreign_stale_and_out_of_round_measurements(cfg):
     assert isinstance(rej, Rejected) and "not this zone" in rej.reason
     out = zone.on_measurement(m0, 0.0)
     assert [type(a) for a in out] == [Send] and isinstance(out[0].message, Multipliers)
-    (again,) = zone.on_measurement(m0, 0.0)  # duplicate period start
-    assert isinstance(again, Rejected) and "stale" in again.reason
+    (again,) = zone.on_measurement(m0, 0.0)  # the plant repeats the round: the same answer, nothing else
+    assert again == out[0] and zone.waiting == 1 and zone.rejected == 1 and zone.stats["repeats_answered"] == 1
+    zone.on_measurement(dataclasses.replace(m0, iteration=1), 0.0)  # the round moves on
+    (stale,) = zone.on_measurement(m0, 0.0)  # now the period start is two rounds old
+    assert isinstance(stale, Rejected) and "stale" in stale.reason
     ahead = dataclasses.replace(m0, period=3, iteration=4)
     (rej,) = zone.on_measurement(ahead, 0.0)
     assert isinstance(rej, Rejected) and "beyond the next" in rej.reason
@@ -236,3 +239,36 @@ def test_a_stop_rule_that_never_holds_closes_at_the_cap(cfg):
                                                                   stop_voltage_change_pu=0.0))
     closed, _ = _drive(_runner(capped), random.Random(5))
     assert closed.iterations == 7 and not closed.converged
+
+
+@pytest.mark.parametrize("lost", [ZoneMeasurement, Multipliers, Setpoint])
+def test_a_lost_message_costs_a_repeat_of_its_round_and_the_result_is_that_of_a_loss_free_run(cfg, lost):
+    """A seeded 15 % of the messages of one kind vanish; the plant repeats a late round's opening after
+    resend_after_s and the zones answer a repeat with what they sent: no deadline fires and the iterates are the
+    loss-free ones."""
+    ref = run_static(cfg, "distributed", record=False)
+    runner = _runner(cfg)
+    plant = runner.round
+    plant.settings = dataclasses.replace(plant.settings, round_deadline_s=2.0, resend_after_s=0.25)
+    now, dropped, rng = 0.0, 0, random.Random(3)
+    pending = list(plant.begin_period(now))
+    closed, missed = None, []
+    while closed is None:
+        if not pending:  # nothing in flight: time passes until the plant's next deadline check
+            now += 0.05
+            pending += plant.on_tick(now)
+            continue
+        action = pending.pop(0)
+        if isinstance(action, Send):
+            if isinstance(action.message, lost) and rng.random() < 0.15:
+                dropped += 1
+                continue
+            pending += runner.deliver(action, now)
+        elif isinstance(action, PeriodClosed):
+            closed = action
+        elif type(action).__name__ == "DeadlineMissed":
+            missed.append(action)
+    assert dropped > 10 and plant.resent_rounds >= 1 and not missed
+    assert closed.iterations == ref.iterations
+    np.testing.assert_array_equal(_setpoints(closed), np.r_[ref.p_pu, ref.q_pu])
+    assert closed.bess_mode == tuple([0] * len(cfg.bess.nodes))

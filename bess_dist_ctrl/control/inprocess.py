@@ -112,14 +112,14 @@ class ModeRunner:
         self._routes: dict[str, list[Callable[[object, float], list]]] = {}
         self._setpoint_owner = {topics.setpoint(b): b for b in cfg.bess.nodes}
         for b in cfg.bess.nodes:
-            self._routes[topics.setpoint(b)] = [lambda sp, now, b=b: self.round.on_setpoint(b, sp)]
+            self._routes[topics.setpoint(b)] = [lambda sp, now, b=b: self.round.on_setpoint(b, sp, now)]
         for zr in self.zones:
             self._routes[topics.zone_measurement(zr.bess_node)] = [zr.on_measurement]
             for nb in zr.neighbours:
                 self._routes.setdefault(topics.multipliers(nb), []).append(
                     lambda mm, now, zr=zr, nb=nb: zr.on_multipliers(nb, mm, now))
         if self.central is not None:
-            self._routes[topics.GRID_STATE] = [lambda st, now: self.central.on_state(st)]
+            self._routes[topics.GRID_STATE] = [lambda st, now: self.central.on_state(st, now)]
 
     def _given_injections(self, period: int) -> tuple[np.ndarray, np.ndarray]:
         if self._next is None:

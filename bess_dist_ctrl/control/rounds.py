@@ -17,7 +17,9 @@ Zone round (the plant decides when a period ends):
   (``compute_setpoint`` only caches the iterate, so the agent's state is the same either way);
 - a neighbour silent for ``neighbour_timeout_s`` after the measurement: its last packet (or zeros)
   is used and it is not waited for again until it speaks;
-- deactivate: send a hold (setpoint ``(t, 0)`` at P = Q = 0 clipped into the limits) and stop answering.
+- deactivate: send a hold (setpoint ``(t, 0)`` at P = Q = 0 clipped into the limits) and stop answering;
+- the measurement it answered last, once more (the plant repeats a late round's opening): send again
+  exactly what it sent for it, the multipliers and, if computed, the setpoint. Nothing else changes.
 
 Faults: a zone that starts (or restarts) in the middle of a period, or whose period start was lost,
 begins the period from the first measurement of it that it hears (each carries the period's data)
@@ -134,7 +136,8 @@ def zone_period_data(model: ZoneModel, problem: PeriodProblem) -> ZonePeriodData
 
 def _fresh_stats() -> dict[str, int]:
     return {"clipped": 0, "voltage_violations": 0, "missing_neighbour_events": 0, "iterations": 0,
-            "late_packets": 0, "rejected_this_period": 0, "non_finite_replaced": 0, "skipped_rounds": 0}
+            "late_packets": 0, "rejected_this_period": 0, "non_finite_replaced": 0, "skipped_rounds": 0,
+            "repeats_answered": 0}
 
 
 @dataclass
@@ -176,6 +179,7 @@ class ZoneRound:
         self._complete_packets: set[tuple[int, tuple[int, ...]]] = set()  # (neighbour, nodes) checked complete
         self._heard_plant_s: float | None = None  # steady-clock time of the last measurement
         self.plant_lost = False
+        self._answer: list[Send] = []  # what this zone sent for the measurement it answered last
 
     # --- lifecycle events --------------------------------------------------------------------------
     def activate(self) -> list:
@@ -209,6 +213,10 @@ class ZoneRound:
             starts = m.period > self.period
             if starts and self.period >= 0 and m.period > self.period + 1:
                 raise MessageRejected(topic, f"keyed to period {m.period}, beyond the next one ({self.period + 1})")
+            if not starts and (m.period, m.iteration + 1) == (self.period, self.waiting):
+                self._heard_plant_s = now_s  # the plant repeats the round it waits for: answer it again
+                self.stats["repeats_answered"] += 1
+                return list(self._answer)
             if not starts:
                 if m.iteration == 0:
                     raise MessageRejected(topic, f"stale: period {m.period} already started")
@@ -237,10 +245,10 @@ class ZoneRound:
         self.stamp_s = m.stamp_s
         self.wait_since_s = now_s
         values = self.agent.boundary_multipliers()
-        actions.append(Send(topics.multipliers(self.bess_node),
-                            Multipliers(self.period, nxt, self.stamp_s, self.model.boundary_node_numbers,
-                                        values[0], values[1])))
-        return actions + self._try_compute()
+        self._answer = [Send(topics.multipliers(self.bess_node),
+                             Multipliers(self.period, nxt, self.stamp_s, self.model.boundary_node_numbers,
+                                         values[0], values[1]))]
+        return actions + self._answer + self._try_compute()
 
     def on_multipliers(self, neighbour: int, mm: Multipliers, now_s: float) -> list:
         """A neighbour zone's boundary multipliers."""
@@ -264,11 +272,11 @@ class ZoneRound:
             if mm.iteration > self.stop.max_iterations + 1:
                 raise MessageRejected(topic, f"keyed to iteration {mm.iteration}, beyond the cap of a period "
                                       f"({self.stop.max_iterations})")
-            if mm.period < self.period:  # speculative packet of a period that has ended: not an error
+            if (mm.period, mm.iteration) < (self.period, self.waiting):
+                # a speculative packet of a period that has ended, or a repeat of a round this zone has left:
+                # late, not wrong (it carried nothing out of bounds)
                 self.stats["late_packets"] += 1
                 return []
-            if mm.period == self.period:
-                check_fresh(topic, (mm.period, mm.iteration), (self.period, self.waiting))
         except MessageRejected as err:
             return self._reject(err)
         self._silent.discard(neighbour)
@@ -306,7 +314,7 @@ class ZoneRound:
     def _follow_new_run(self) -> None:
         """Forget the round state of the lost plant's run (the multipliers stay: a warm start)."""
         self.period, self.waiting, self._computed = -1, 0, None
-        self._packets, self._silent = {}, set()
+        self._packets, self._silent, self._answer = {}, set(), []
         self.plant_lost = False
 
     def _begin_period(self, m: ZoneMeasurement) -> None:
@@ -342,8 +350,9 @@ class ZoneRound:
         self._packets.pop(key, None)
         self._computed = key  # ``waiting`` stays until the measurement of this round arrives
         figures = tuple(x if not math.isnan(x) else math.inf for x in self.report)  # NaN never leaves: "not yet"
-        return [Send(topics.setpoint(self.bess_node), Setpoint(self.period, self.waiting, self.stamp_s, p, q,
-                                                                *figures))]
+        send = Send(topics.setpoint(self.bess_node), Setpoint(self.period, self.waiting, self.stamp_s, p, q, *figures))
+        self._answer = [*self._answer[:1], send]
+        return [send]
 
     def _reject(self, err: MessageRejected) -> list:
         self.rejected += 1
@@ -365,6 +374,8 @@ class CentralRound:
         self.plant_timeout_s = math.inf
         self.plant_lost = False
         self._heard_plant_s: float | None = None
+        self._answer: list = []  # the setpoints sent for the last period solved
+        self.repeats_answered = 0
 
     def activate(self) -> list:
         """Answer periods again."""
@@ -394,15 +405,19 @@ class CentralRound:
         self._heard_plant_s, self.plant_lost = now_s, False
         if st.state_nodes != self.state_nodes or st.bess_nodes != self.bess_nodes:
             return self._reject("node or BESS list differs from the configuration")
-        if st.period <= self.last_period:
+        if st.period == self.last_period and st.period >= 0:  # the plant repeats a late period: answer again
+            self.repeats_answered += 1
+            return list(self._answer)
+        if st.period < self.last_period:
             return self._reject(f"stale: period {st.period} already solved")
         cfg = self.cfg
         sol = self.solver.solve(period_problem(cfg, st.p_base_pu, st.q_base_pu, st.energy_puh))
         lim = limit_setpoints(cfg.bess, st.energy_puh, sol.p_pu, sol.q_pu, cfg.control.period_h)
         self.last_period = st.period
-        actions: list = [Send(topics.setpoint(b), Setpoint(st.period, 1, st.stamp_s, float(lim.p_pu[z]),
+        self._answer = [Send(topics.setpoint(b), Setpoint(st.period, 1, st.stamp_s, float(lim.p_pu[z]),
                                                           float(lim.q_pu[z]), 0.0, 0.0))
-                         for z, b in enumerate(self.bess_nodes)]
+                        for z, b in enumerate(self.bess_nodes)]
+        actions: list = list(self._answer)
         actions.append(CentralReport(st.period, sol.status, sol.elastic, sol.solve_ms, int(lim.clipped.sum()),
                                      self.rejected))
         return actions

@@ -51,6 +51,7 @@ START_PERIOD = 690  # 11:30 with 60 s periods: the stretch contains the PV peak
 LATENCY_S = 0.001  # one message's trip through the simulated network, s
 TICK_S = 0.05  # the machines' deadline checks while nothing arrives, s (the nodes' timers do the same)
 ROUND_DEADLINE_S = 2.0  # plant: wait for a round's setpoints, s
+RESEND_AFTER_S = 0.25  # plant: repeat a late round's opening messages every this long, s
 NEIGHBOUR_TIMEOUT_S = 1.0  # zone: wait for a neighbour's multipliers, s (below the plant's deadline)
 PLANT_TIMEOUT_S = 10.0  # zone: the plant's watchdog, s
 PERIOD_CAP_S = 600.0  # virtual time after which a period that has not closed counts as stalled, s
@@ -86,6 +87,7 @@ class Outcome:
     modes: list[tuple[int, ...]] = field(default_factory=list)
     rejected: int = 0
     deadlines_missed: int = 0
+    resent_rounds: int = 0  # rounds whose opening the plant had to repeat (a message of it was lost or late)
 
 
 class SimulatedFeeder:
@@ -119,7 +121,7 @@ class SimulatedFeeder:
             self.auth = {n: Authenticator.load(self.keystore, n) for n in nodes}
 
     def _new_plant_round(self) -> PlantRound:
-        settings = PlantRoundSettings.from_config(self.cfg, DISTRIBUTED, None, ROUND_DEADLINE_S)
+        settings = PlantRoundSettings.from_config(self.cfg, DISTRIBUTED, None, ROUND_DEADLINE_S, RESEND_AFTER_S)
         return PlantRound(self.plant, settings,
                           lambda t: period_injections(self.cfg, START_PERIOD + self.offset + t))
 
@@ -249,6 +251,7 @@ class SimulatedFeeder:
             self._queue.clear()
             self._tick()  # the zones' watchdogs fire
             self.rejected_extra += self.plant_round.rejected
+            self.outcome.resent_rounds += self.plant_round.resent_rounds
             self.offset += self.plant_round.period + 1
             self.plant_round = self._new_plant_round()  # restarted: numbers periods from 0 again
 
@@ -274,6 +277,7 @@ def run(cfg: SystemConfig, name: str, schedule: Schedule, periods: int, seed: in
                 sim.outcome.setpoints_beyond_ratings += 1
     sim.outcome.rejected = sim.rejected_extra + (sim.plant_round.rejected if sim.plant_round else 0) + sum(
         z.rejected for z in sim.zones.values() if z is not None)
+    sim.outcome.resent_rounds += sim.plant_round.resent_rounds if sim.plant_round else 0
     return sim.outcome
 
 
@@ -373,6 +377,7 @@ def campaign(cfg: SystemConfig, names: list[str], periods: int, seed: int) -> li
                      "fallback_overvoltage_minutes": fallback[0],
                      "rejoin_periods": rejoin_periods(cfg, table[name], out),
                      "rejected": out.rejected, "deadlines_missed": out.deadlines_missed,
+                     "resent_rounds": out.resent_rounds,
                      "fallback_bess_periods": int(sum(m != OPTIMISED for modes in out.modes for m in modes))})
     return rows
 

@@ -9,3 +9,4 @@
     periods: 0                  # 0 = the whole case
     expected_recorders: 1       # subscribers (besides controllers) to wait for before period 0
     round_deadline_s: 2.0       # steady-clock wait for a round's setpoints; then the missing BESS go to fallback
+    resend_after_s: 0.25        # steady-clock wait before a late round's opening messages go out again (< deadline)

@@ -72,6 +72,8 @@ class GridSimNode(ManagedNode):
         declare_number(self, "periods", 0, "periods to run (0 = the whole case)")
         declare_number(self, "round_deadline_s", timing.ROUND_DEADLINE_S,
                        "steady s a round waits for its setpoints before the missing BESS go to local fallback")
+        declare_number(self, "resend_after_s", timing.RESEND_AFTER_S,
+                       "steady s after which a late round's opening messages go out again (below round_deadline_s)")
         self.round: PlantRound | None = None
         self.active = False
 
@@ -84,6 +86,10 @@ class GridSimNode(ManagedNode):
             model = choice_parameter(self, "plant_model", PLANT_MODELS)
             periods = integer_parameter(self, "periods")
             deadline_s = seconds_parameter(self, "round_deadline_s", positive=True)
+            resend_s = seconds_parameter(self, "resend_after_s", positive=True)
+            if resend_s >= deadline_s:
+                raise ConfigError("parameter", "resend_after_s",
+                                  f"expected below round_deadline_s ({deadline_s:g} s), got {resend_s:g}")
             # who each tagged packet is for, and whose packets the setpoint topics carry, in this mode
             receivers = ({topics.zone_measurement(b): [topics.zone_node(b)] for b in cfg.bess.nodes}
                          if mode == DISTRIBUTED else {topics.GRID_STATE: [topics.CENTRAL_NODE]}
@@ -101,7 +107,7 @@ class GridSimNode(ManagedNode):
         self.n_periods = periods or full
         feeder = Feeder(cfg.buses)
         soc0 = cfg.static.soc_initial if case == "static" else cfg.day_soc_initial
-        settings = PlantRoundSettings.from_config(cfg, mode, self.n_periods, deadline_s)
+        settings = PlantRoundSettings.from_config(cfg, mode, self.n_periods, deadline_s, resend_s)
         self.round = PlantRound(Plant(cfg, feeder, model, soc0), settings, lambda t: case_injections(cfg, case, t))
         self.neighbour_count = {m.bess_node: len(m.neighbour_zones) for m in build_zone_models(cfg, feeder)}
         e = self.entities
@@ -234,7 +240,8 @@ class GridSimNode(ManagedNode):
             "plant_clipped_units": c.plant_clipped_units, "rejected_messages": c.rejected_messages,
             "held_units": list(c.held_units),
             "bess_mode": {b: BESS_MODES[m] for b, m in zip(self.cfg.bess.nodes, c.bess_mode, strict=True)},
-            "rejected_by_topic": dict(self.rejections.counts), "authentication": self.wire.authenticated},
+            "rejected_by_topic": dict(self.rejections.counts), "authentication": self.wire.authenticated,
+            "resent_rounds": self.round.resent_rounds},
             force=c.last)
 
     def _case_complete(self, c: CaseComplete) -> None:

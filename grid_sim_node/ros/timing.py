@@ -12,6 +12,7 @@ from __future__ import annotations
 MATCH_TIMEOUT_S = 20.0  # activation waits this long for the round's subscribers to match
 NEIGHBOUR_TIMEOUT_S = 1.0  # a zone passes over a neighbour silent for this long (below ROUND_DEADLINE_S)
 ROUND_DEADLINE_S = 2.0  # the plant closes a round without the setpoints still missing after this (fallback)
+RESEND_AFTER_S = 0.25  # the plant repeats a late round's opening messages every this long (below ROUND_DEADLINE_S)
 PLANT_TIMEOUT_S = 10.0  # a controller that hears no measurement for this long reports the plant lost
 DIAGNOSTICS_PERIOD_S = 1.0  # at most one OK diagnostics report per this wall time (diagnostic_updater's 1 Hz)
 
