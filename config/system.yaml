@@ -76,3 +76,9 @@ cases:
     soc_initial: 0.5
   day:                                # paper sec. 5.2: 24 h at 1-minute periods
     soc_initial: 0.55
+  stressed:                           # issue 11: the static and the day case with every PV at pv_scale times
+    # pv.rating_mw, so that the upper voltage limit binds at the optimum around noon (neither headline case
+    # makes it bind: their optimum keeps V max near 1.047 p.u.). At 1.25 the day's optimum holds 1.05 p.u. for
+    # about two hours around noon and the hard problem stays feasible every minute; at 1.5 the static case's
+    # hard problem is infeasible (even every BESS absorbing at full rating leaves nodes above 1.05 p.u.).
+    pv_scale: 1.25

@@ -9,7 +9,7 @@ from __future__ import annotations
 import csv
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -139,6 +139,7 @@ class SystemConfig:
     static: StaticCase
     day_soc_initial: float
     fallback_volt_var: VoltVarCurve
+    stressed_pv_scale: float  # cases.stressed.pv_scale: PV output multiplier of the stressed variant (issue 11)
 
     @property
     def periods_per_day(self) -> int:
@@ -412,4 +413,10 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
         static=static,
         day_soc_initial=_number(tree, "cases.day.soc_initial", file, low=soc_min, high=soc_max),
         fallback_volt_var=_volt_var(tree, file),
+        stressed_pv_scale=_number(tree, "cases.stressed.pv_scale", file, positive=True),
     )
+
+
+def stressed_variant(cfg: SystemConfig) -> SystemConfig:
+    """The stressed variant of ``cfg``: every PV at ``cases.stressed.pv_scale`` times its rating (issue 11)."""
+    return replace(cfg, pv_rating_pu=cfg.pv_rating_pu * cfg.stressed_pv_scale)
