@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import math
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -19,13 +20,45 @@ import yaml
 from bess_msgs_py.errors import ConfigError
 from bess_msgs_py.protocol import StopRule
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
+ROS_PACKAGE = "bess_dist_ctrl"  # the ament package (package.xml) that installs config/ as share/<it>/config/
+CHECKOUT_CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"  # beside the Python packages: a checkout
+
+
+def find_config_dir() -> Path:
+    """The folder of ``system.yaml`` and the nodes' parameter files (``ros/``), in this order:
+
+    1. ``config/`` beside the Python packages: a checkout or a ``pip install -e .``, so editing the
+       repository's config takes effect;
+    2. ``share/bess_dist_ctrl/config`` of the ROS package found through ``ament_index_python``
+       (``AMENT_PREFIX_PATH``, as ``ros2 run`` finds it): a colcon install tree, no checkout needed;
+    3. ``<sys.prefix>/share/bess_dist_ctrl/config``: a plain ``pip install .`` (setup.py's data files).
+
+    If none holds a ``system.yaml``, the checkout path (loading it then fails naming that path).
+    """
+    if (CHECKOUT_CONFIG_DIR / "system.yaml").is_file():
+        return CHECKOUT_CONFIG_DIR
+    candidates: list[Path] = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+    except ImportError:  # pip users without ROS
+        pass
+    else:
+        try:
+            candidates.append(Path(get_package_share_directory(ROS_PACKAGE)) / "config")
+        except (LookupError, OSError):  # not in the index, or AMENT_PREFIX_PATH unset
+            pass
+    candidates.append(Path(sys.prefix) / "share" / ROS_PACKAGE / "config")
+    for folder in candidates:
+        if (folder / "system.yaml").is_file():
+            return folder
+    return CHECKOUT_CONFIG_DIR
+
+
+CONFIG_DIR = find_config_dir()
 DEFAULT_SYSTEM_FILE = CONFIG_DIR / "system.yaml"
 MINUTES_PER_DAY = 1440  # rows of the profile file: one per minute
 SECONDS_PER_DAY = 86400.0
 BUS_TABLE_COLUMNS = ("node", "ieee_bus", "parent_node", "r_pu", "x_pu", "p_load_peak_mw", "q_load_peak_mvar")
-
-
 
 
 @dataclass(frozen=True)

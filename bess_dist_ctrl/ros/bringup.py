@@ -44,7 +44,7 @@ from grid_sim_node.config import CONFIG_DIR, DEFAULT_SYSTEM_FILE, load_system
 from grid_sim_node.ros import timing
 from grid_sim_node.ros.common import ROUND_QOS
 
-ROOT = CONFIG_DIR.parent
+ROOT = Path(__file__).resolve().parents[2]  # holds the Python packages: the checkout or an install's site-packages
 PARAMS_DIR = CONFIG_DIR / "ros"
 RECORDER_NICE = 10
 ZONE_MODULE = "bess_dist_ctrl"  # the documented entry points (python -m ...)
