@@ -5,7 +5,8 @@ of a temporary workspace, into that workspace's build and install trees. Every l
 environment of the sourced ``install/setup.sh`` without the checkout on ``PYTHONPATH`` and from another
 working directory: executables are found with ``ament_index_python`` as ``ros2 run`` finds them, the installed
 code is checked to load its modules, config and parameter files from the install tree, each node executable
-starts and configures, and the static distributed case runs from there with its bag.
+starts and configures, the static distributed case runs from there with its bag, the installed compare reports
+on that bag and the installed study runs.
 """
 
 from __future__ import annotations
@@ -190,6 +191,27 @@ def test_static_distributed_case_from_the_install_tree(workspace: Workspace, tmp
     ref = run_static(load_system(), "distributed")
     assert period.iterations == ref.iterations == summary["iterations_total"]
     np.testing.assert_allclose(period.p_applied_pu, ref.p_pu, rtol=0, atol=1e-9)
+    # the installed compare turns that bag into Table 2 and the report
+    report = tmp_path / "report"
+    done = subprocess.run([str(ros2_run_path(PACKAGE, "compare")), str(bag), "--out", str(report)],
+                          env=workspace.env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "distributed" in (report / "table2.md").read_text() and (report / "report.html").is_file()
+
+
+def test_tool_executables_run_from_the_install_tree(workspace: Workspace, tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """``study`` runs the static study on the installed config; ``replay`` answers ``--help`` (its run needs
+    a live graph and a bag: the ROS tests cover it)."""
+    monkeypatch.setenv("AMENT_PREFIX_PATH", workspace.env["AMENT_PREFIX_PATH"])
+    done = subprocess.run([str(ros2_run_path(PACKAGE, "study")), "static", "--json"], env=workspace.env,
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    study = json.loads(done.stdout)
+    assert study["case"] == "static" and study["distributed"]["violation_fraction"] == 0.0
+    done = subprocess.run([str(ros2_run_path(PACKAGE, "replay")), "--help"], env=workspace.env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and "--rate" in done.stdout, done.stderr[-3000:]
 
 
 def test_config_dir_is_found_in_checkout_then_ament_index_then_prefix(tmp_path: Path,
