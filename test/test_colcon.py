@@ -87,8 +87,8 @@ def ros2_run_path(package: str, executable: str) -> Path:
     """What ``ros2 run <package> <executable>`` runs (ros2run's get_executable_path): the one executable file
     of that name under ``lib/<package>/`` of the package's prefix in the ament index (``AMENT_PREFIX_PATH``)."""
     base = Path(get_package_prefix(package)) / "lib" / package
-    found = [p for p in sorted(base.rglob(executable))
-             if p.is_file() and os.access(p, os.X_OK) and not any(part.startswith(".") for part in p.parts)]
+    found = [p for p in sorted(base.rglob(executable)) if p.is_file() and os.access(p, os.X_OK)
+             and not any(part.startswith(".") for part in p.relative_to(base).parts)]  # ros2run skips dot dirs
     assert len(found) == 1, f"ros2 run {package} {executable}: found {found} under {base}"
     return found[0]
 
