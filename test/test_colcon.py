@@ -14,11 +14,13 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
 import time
 import tomllib
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -237,3 +239,30 @@ def test_config_dir_is_found_in_checkout_then_ament_index_then_prefix(tmp_path: 
     assert config_module.find_config_dir() == pip_prefix / "share" / PACKAGE / "config"
     monkeypatch.setattr(sys, "prefix", str(tmp_path / "empty"))
     assert config_module.find_config_dir() == tmp_path / "no_checkout" / "config"  # loading then names this path
+
+
+def test_wheel_gives_pip_users_the_same_scripts_and_config(tmp_path: Path) -> None:
+    """``pip install .`` (the wheel, built the way pip builds it) installs the same console scripts and puts
+    config/ under ``share/bess_dist_ctrl/`` of the environment, where ``find_config_dir`` looks third."""
+    src = tmp_path / "src"  # a copy: an in-tree build would leave build/ in the shared checkout
+    keep = ("bess_dist_ctrl", "bess_msgs_py", "grid_sim_node", "config", "resource")
+    for name in keep:
+        shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    for name in ("pyproject.toml", "setup.py", "setup.cfg", "package.xml"):
+        shutil.copy(ROOT / name, src / name)
+    done = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(tmp_path / "dist"),
+                           str(src)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    (wheel,) = (tmp_path / "dist").glob("*.whl")
+    with zipfile.ZipFile(wheel) as z:
+        names = z.namelist()
+        (entry_points,) = [n for n in names if n.endswith(".dist-info/entry_points.txt")]
+        lines = z.read(entry_points).decode().splitlines()
+    start = lines.index("[console_scripts]") + 1
+    scripts = dict(ln.split(" = ") for ln in lines[start:] if " = " in ln)
+    assert scripts == tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert set(scripts) == set(EXECUTABLES)
+    data = {n.split(".data/data/", 1)[1] for n in names if ".data/data/" in n}
+    wanted = {f"share/{PACKAGE}/{p.relative_to(ROOT)}" for pattern in ("config/*.yaml", "config/*.csv",
+                                                                       "config/ros/*.yaml") for p in ROOT.glob(pattern)}
+    assert data == wanted | {f"share/{PACKAGE}/package.xml", f"share/ament_index/resource_index/packages/{PACKAGE}"}
