@@ -19,6 +19,23 @@ def zone_node(bess_node: int) -> str:
     return f"bess_ctrl_{bess_node}"
 
 
+# A fault relay (bess_dist_ctrl.ros.relay, the fault campaign) stands between a sender and the receivers
+# of its round topics: the sender's topic is remapped to this prefix plus the resolved name, the relay
+# republishes on the resolved name. A publisher on a relayed topic has one subscriber to wait for.
+FAULT_RELAY_PREFIX = "/fault_relay"
+FAULT_RELAY_NODE = "fault_relay"
+
+
+def relayed(resolved_topic: str) -> str:
+    """The name a sender publishes ``resolved_topic`` under when a fault relay stands in between."""
+    return FAULT_RELAY_PREFIX + resolved_topic
+
+
+def is_relayed(resolved_topic: str) -> bool:
+    """Whether a resolved topic name is a fault relay's input."""
+    return resolved_topic.startswith(FAULT_RELAY_PREFIX + "/")
+
+
 CLOCK = "/clock"
 DIAGNOSTICS = "diagnostics"
 BUS_VOLTAGE = "grid/bus_voltage"

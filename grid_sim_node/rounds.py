@@ -20,10 +20,14 @@ Faults: every round has a deadline (``round_deadline_s`` on the steady clock, pa
 of the events). At the deadline the round closes with what it has: a BESS whose setpoint is missing
 goes to *fallback*, the inverter's own volt-var (IEEE 1547-2018) from its node voltage with P = 0,
 and is not waited for again until its controller speaks: a setpoint of the round under way takes
-it back at once, a late one of the same period from the next round on. A hold (a setpoint keyed
+it back at once, a late one of this period or the one before from the next round on. A hold (a setpoint keyed
 ``(t, 0)``, P = Q = 0 through the limits) leaves its BESS at that setpoint and counts its controller
 as converged until it sends a regular setpoint again; a hold keyed to another period or with other
 values is rejected, and so is a setpoint beyond the converter ratings.
+
+Real time: with ``period_budget_s`` finite (a real-time factor F: ``period_s / F`` of the steady
+clock), a period that has not closed when its time is up closes then: the last round applied stands
+(not converged), or, if none was, this round's setpoints with the BESS still awaited in fallback.
 
 Loss: a round still waiting ``resend_after_s`` after it opened (and again every ``resend_after_s``
 until its deadline) sends the messages that opened it once more, unchanged (same key, same values).
@@ -127,20 +131,25 @@ class PlantRoundSettings:
     v_upper_pu: float
     round_deadline_s: float = math.inf  # steady-clock wait for a round's setpoints before fallback, s
     resend_after_s: float = math.inf  # steady-clock wait before a late round's opening messages go out again, s
+    period_budget_s: float = math.inf  # steady-clock length of a period (real-time pacing), s: then it closes
 
     def __post_init__(self) -> None:
         if self.mode not in PLANT_MODES:
             raise ProtocolError(f"plant mode {self.mode!r} unknown; expected one of {PLANT_MODES}")
-        if not (self.resend_after_s > 0.0 and self.round_deadline_s > 0.0):
+        if not (self.resend_after_s > 0.0 and self.round_deadline_s > 0.0 and self.period_budget_s > 0.0):
             raise ProtocolError(f"resend_after_s {self.resend_after_s} and round_deadline_s {self.round_deadline_s} "
                                 "must be positive")
 
     @classmethod
     def from_config(cls, cfg: SystemConfig, mode: str, n_periods: int | None,
-                    round_deadline_s: float = math.inf, resend_after_s: float = math.inf) -> PlantRoundSettings:
-        """The settings of a feeder described by ``cfg``."""
+                    round_deadline_s: float = math.inf, resend_after_s: float = math.inf,
+                    real_time_factor: float = 0.0) -> PlantRoundSettings:
+        """The settings of a feeder described by ``cfg``; ``real_time_factor`` F > 0: a period lasts
+        ``period_s / F`` of the steady clock (0: lock-step, as fast as the rounds go)."""
+        budget = cfg.control.period_s / real_time_factor if real_time_factor > 0 else math.inf
         return cls(mode, tuple(cfg.bess.nodes), zone_node_numbers(cfg), cfg.buses.n_nodes, cfg.control.stop_rule,
-                   cfg.control.period_s, n_periods, cfg.v_lower_pu, cfg.v_upper_pu, round_deadline_s, resend_after_s)
+                   cfg.control.period_s, n_periods, cfg.v_lower_pu, cfg.v_upper_pu, round_deadline_s, resend_after_s,
+                   budget)
 
 
 class PlantRound:
@@ -170,10 +179,12 @@ class PlantRound:
         self._got: dict[int, Setpoint] = {}
         self._awaited: set[int] = set()  # BESS whose setpoint for the current round is still due
         self._opened_s = 0.0  # steady-clock time the current round opened
+        self.period_opened_s = 0.0  # steady-clock time the current period began
         self._opening: list[Send] = []  # the messages that opened the current round (repeated while it is late)
         self._repeats = 0  # repeats of the current round's opening so far
         self.resent_rounds = 0  # rounds of the case whose opening went out more than once
         self.duplicates = 0  # setpoints that arrived again, identical: ignored (not rejections)
+        self.late = 0  # setpoints of a round that had moved on when they arrived: ignored (not rejections)
         self._voltage = np.ones(settings.n_nodes)  # the last measured node voltages (fallback's input)
         self._last: tuple[np.ndarray, np.ndarray, PlantMeasurement] | None = None
 
@@ -184,6 +195,9 @@ class PlantRound:
             raise ProtocolError("begin_period while a period is under way or after the case is complete")
         t = self.period + 1
         self.period, self.open, self._last = t, True, None
+        self.period_opened_s = now_s
+        self.fallback -= self._rejoining  # controllers that spoke since the last round: awaited from the start
+        self._rejoining.clear()
         self._fell_back = set(self.fallback)
         self.plant.set_operating_point(*self.injections(t))
         stamp = self._stamp(0)
@@ -219,14 +233,18 @@ class PlantRound:
         unit = self._unit[bess_node]
         if not self.plant.within_ratings(sp.p_setpoint_pu, sp.q_setpoint_pu, unit):
             return self._reject(topic, f"beyond the converter ratings: P={sp.p_setpoint_pu:g}, Q={sp.q_setpoint_pu:g}")
+        key, current = (sp.period, sp.iteration), (self.period, self.iteration)
+        if (bess_node in self.fallback and self.period - 1 <= sp.period <= self.period
+                and (key < current or not self.open)):
+            # its controller is back, a round late (or the period it answered closed without it: when every
+            # BESS is in fallback a period awaits nobody): awaited again from the next round on
+            self._rejoining.add(bess_node)
+            return []
         if not self.open:
             return self._reject(topic, "no period is under way")
-        key, current = (sp.period, sp.iteration), (self.period, self.iteration)
         if key < current:
-            if bess_node in self.fallback and sp.period == self.period:  # its controller is back, a round late
-                self._rejoining.add(bess_node)
-                return []
-            return self._reject(topic, f"stale: (period, iteration) {key} is older than {current}")
+            self.late += 1  # an answer to a repeat, or delayed on the way: the round has moved on; not wrong
+            return []
         if key != current:
             return self._reject(topic, f"ahead of the round: {key} while the plant is at {current}")
         if bess_node in self._got:
@@ -243,6 +261,8 @@ class PlantRound:
     def on_tick(self, now_s: float) -> list[Action]:
         """Deadline check: a round open longer than ``round_deadline_s`` closes with what it has; before that,
         every ``resend_after_s`` its opening messages go out again."""
+        if self.open and now_s - self.period_opened_s >= self.settings.period_budget_s:
+            return self._close_on_time(now_s)
         if not self.open or not self._awaited:
             return []
         waited = now_s - self._opened_s
@@ -273,21 +293,26 @@ class PlantRound:
         self._awaited.discard(bess_node)
         return self._try_round(now_s)
 
+    def _close_on_time(self, now_s: float) -> list[Action]:
+        """Real-time pacing: the period's time is up. The setpoints of the last round applied stand
+        (not converged); if no round was applied yet, the BESS still awaited go to fallback."""
+        if self._last is not None and self.settings.mode == DISTRIBUTED:
+            return self._close(self.iteration - 1, *self._last, converged=False)
+        missed = tuple(sorted(self._awaited))
+        self.fallback.update(missed)
+        self._fell_back.update(missed)
+        self._awaited.clear()
+        p, q = self._round_setpoints()
+        done = self.iteration - 1 if self.settings.mode == DISTRIBUTED else 1
+        actions: list[Action] = [DeadlineMissed(self.period, self.iteration, missed)] if missed else []
+        return actions + self._close(done, p, q, self.plant.measure(p, q), converged=False)
+
     # --- the round ---------------------------------------------------------------------------------
     def _try_round(self, now_s: float) -> list[Action]:
         if not self.open or self.settings.mode == NONE or self._awaited:
             return []
-        got, held, k = self._got, self.held, self.iteration
-        fallback = self.plant.fallback(self._voltage) if self.fallback else None
-        p = np.empty(len(self.bess_nodes))
-        q = np.empty(len(self.bess_nodes))
-        for z, b in enumerate(self.bess_nodes):
-            if b in got:
-                p[z], q[z] = got[b].p_setpoint_pu, got[b].q_setpoint_pu
-            elif b in held:
-                p[z], q[z] = held[b]
-            else:
-                p[z], q[z] = fallback.p_pu[z], fallback.q_pu[z]
+        got, k = self._got, self.iteration
+        p, q = self._round_setpoints()
         if self.settings.mode == CENTRALIZED:
             return self._close(1, p, q, self.plant.measure(p, q), converged=not self.fallback)
         stop = self.settings.stop
@@ -304,6 +329,21 @@ class PlantRound:
         self.iteration = k + 1
         self._new_round(now_s)
         return actions + self._try_round(now_s)
+
+    def _round_setpoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """This round's P and Q per BESS: its controller's setpoint, its hold, or its local fallback."""
+        got, held = self._got, self.held
+        fallback = self.plant.fallback(self._voltage) if self.fallback else None
+        p = np.empty(len(self.bess_nodes))
+        q = np.empty(len(self.bess_nodes))
+        for z, b in enumerate(self.bess_nodes):
+            if b in got:
+                p[z], q[z] = got[b].p_setpoint_pu, got[b].q_setpoint_pu
+            elif b in held:
+                p[z], q[z] = held[b]
+            else:
+                p[z], q[z] = fallback.p_pu[z], fallback.q_pu[z]
+        return p, q
 
     def _measurements(self, k: int, measurement: PlantMeasurement) -> list[Action]:
         """The zone measurements and grid/bus_voltage of iteration ``k``."""

@@ -128,7 +128,7 @@ def test_zone_watchdog_reports_a_silent_plant_once_and_follows_a_restarted_one(c
 def test_a_plausible_forged_packet_does_not_knock_the_feeder_out_of_convergence(cfg):
     """One forged multiplier packet (within the bounds) once drove every later period to the iteration cap."""
     forged = faults.Schedule(inject=lambda t, k: [(topics.multipliers(21), Multipliers(
-        t, k + 40, 0.0, [19], np.full(1, 0.05), np.zeros(1)), None)] if t == 0 else [])
+        t, k + 40, 0.0, [19], np.full(1, 0.05), np.zeros(1)))] if t == 0 else [])
     sim = faults.SimulatedFeeder(cfg, forged, seed=1)
     its = [sim.run_period(t).iterations for t in range(4)]
     assert its[0] < cfg.control.max_iterations and max(its[1:]) < 60, its
@@ -204,7 +204,7 @@ def test_a_strangers_well_formed_setpoint_moves_a_battery_only_without_authentic
 
     def forged(t: int, k: int, raw: bool):
         sp = Setpoint(t, 0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        return [(topics.setpoint(25), sp.to_cdr() if raw else sp, None)]
+        return [(topics.setpoint(25), sp.to_cdr() if raw else sp)]
 
     def applied_p(schedule) -> tuple[list[float], int]:
         sim = faults.SimulatedFeeder(cfg, schedule, seed=1)

@@ -272,3 +272,19 @@ def test_a_lost_message_costs_a_repeat_of_its_round_and_the_result_is_that_of_a_
     assert closed.iterations == ref.iterations
     np.testing.assert_array_equal(_setpoints(closed), np.r_[ref.p_pu, ref.q_pu])
     assert closed.bess_mode == tuple([0] * len(cfg.bess.nodes))
+
+
+def test_when_every_bess_is_in_fallback_a_controller_that_speaks_between_periods_rejoins_at_the_next(cfg):
+    """With every controller cut off, a period awaits nobody and closes at once, so a returning controller's
+    setpoint always arrives after its period closed: it must still count as the controller being back."""
+    runner = _runner(cfg, n_periods=None)
+    plant = runner.round
+    plant.fallback = set(cfg.bess.nodes)
+    first = plant.begin_period(0.0)
+    closed = [a for a in first if isinstance(a, PeriodClosed)]
+    assert closed and closed[0].bess_mode == tuple([1] * len(cfg.bess.nodes)) and not plant.open
+    assert plant.on_setpoint(9, Setpoint(0, 1, 0.0, 0.0, 0.0, math.inf, math.inf), 0.1) == []  # not rejected
+    assert plant.rejected == 0
+    second = plant.begin_period(0.2)
+    assert plant.open and not [a for a in second if isinstance(a, PeriodClosed)]  # it waits for BESS 9 again
+    assert 10 in plant.fallback and 9 not in plant.fallback  # only the one that spoke

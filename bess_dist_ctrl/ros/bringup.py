@@ -24,6 +24,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import rclpy
@@ -68,8 +70,9 @@ def renice(pid: int, nice: int) -> None:
 
 def node_command(module: str, name: str, namespace: str, params: dict[str, object], params_file: str) -> list[str]:
     """The command line of one node process."""
-    cmd = [sys.executable, "-m", module, "--ros-args", "-r", f"__node:={name}",
-           "--params-file", str(PARAMS_DIR / params_file)]
+    cmd = [sys.executable, "-m", module, "--ros-args", "-r", f"__node:={name}"]
+    if params_file:
+        cmd += ["--params-file", str(PARAMS_DIR / params_file)]
     if namespace:
         cmd += ["-r", f"__ns:={namespace}", "-r", f"/clock:={namespace}/clock"]
     for key, value in params.items():
@@ -84,11 +87,35 @@ def params_file_value(path: Path, name: str, default: float) -> float:
     return float(value)
 
 
+@dataclass
+class Launch:
+    """What a program driving bringup from Python (the fault campaign) may add to a run; the command
+    line leaves it empty. Node names are the process names (``grid_sim``, ``bess_ctrl_9``, ``recorder``,
+    ``fault_relay``); ``controllers`` in ``params``/``prefix``/``env`` means every controller."""
+
+    params: dict[str, dict[str, object]] = field(default_factory=dict)  # name -> extra -p parameters
+    remaps: dict[str, list[str]] = field(default_factory=dict)  # name -> extra -r FROM:=TO rules
+    prefix: dict[str, list[str]] = field(default_factory=dict)  # name -> command prefix (ros2 launch's prefix)
+    env: dict[str, dict[str, str]] = field(default_factory=dict)  # name -> environment overrides
+    first: list[tuple[str, str, dict[str, object]]] = field(default_factory=list)  # (module, name, params) started
+    # before everything else and stopped after it (the fault relay)
+    tolerated_exits: set[str] = field(default_factory=set)  # names whose exit does not end the run
+    on_period: Callable[[Bringup, Node, PeriodSummary], None] | None = None  # called from the spin loop
+    done: Callable[[Bringup], bool] | None = None  # the run's end (default: the case's periods summarised)
+
+    def for_node(self, table: dict, name: str) -> object:
+        """The entry of ``table`` for ``name`` (a controller falls back to the ``controllers`` entry)."""
+        if name in table:
+            return table[name]
+        return table.get("controllers") if name.startswith("bess_ctrl_") else None
+
+
 class Bringup:
     """Owns the child processes and the small ROS node that drives them."""
 
-    def __init__(self, args: argparse.Namespace) -> None:
+    def __init__(self, args: argparse.Namespace, launch: Launch | None = None) -> None:
         self.args = args
+        self.launch = launch or Launch()
         self.ns = args.namespace.rstrip("/")
         if self.ns and not self.ns.startswith("/"):
             self.ns = "/" + self.ns
@@ -107,25 +134,50 @@ class Bringup:
         self.running = False  # every node is active and the case is under way
         self.reported_exits: set[str] = set()
         self.summaries: dict[int, PeriodSummary] = {}
-        self.n_periods = args.periods or self.cfg.case_periods(args.case)
+        self.summary_log: list[tuple[float, PeriodSummary]] = []  # (steady s, summary) in arrival order
+        self._reported_periods = 0  # summaries handed to launch.on_period
+        self._in_hook = False
+        self.spawned: dict[str, tuple[str, dict[str, object], str]] = {}  # name -> (module, params, params file)
+        self.n_periods = args.periods or self.cfg.case_periods(args.case) - args.first_period
         # activation may itself wait match_timeout_s (as the nodes' parameter files set it) for its peers
         self.transition_timeout_s = timing.transition_timeout_s(max(
             params_file_value(PARAMS_DIR / f, "match_timeout_s", timing.MATCH_TIMEOUT_S)
             for f in ("controller.yaml", "centralized.yaml")))
 
     def _spawn(self, module: str, name: str, params: dict[str, object], params_file: str) -> None:
+        self.spawned[name] = (module, params, params_file)
+        L = self.launch
         base: dict[str, object] = {"config_file": self.args.config}
-        if name != topics.RECORDER_NODE:
+        if name not in (topics.RECORDER_NODE, topics.FAULT_RELAY_NODE):
             base.update(self.auth_params)
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        cmd = node_command(module, name, self.ns, {**base, **params}, params_file)
+        env.update(L.for_node(L.env, name) or {})
+        cmd = node_command(module, name, self.ns, {**base, **params, **(L.for_node(L.params, name) or {})},
+                           params_file)
+        for rule in L.for_node(L.remaps, name) or []:
+            cmd += ["-r", rule]
+        cmd = [*(L.for_node(L.prefix, name) or []), *cmd]
         proc = subprocess.Popen(cmd, env=env, stdout=sys.stderr, stderr=sys.stderr, start_new_session=True)
-        self.procs.append((name, proc))
+        self.procs = [(n, p) for n, p in self.procs if n != name] + [(name, proc)]
+        self.reported_exits.discard(name)
+
+    def respawn(self, name: str, **params: object) -> None:
+        """Start node ``name`` again as a fresh process (its supervisor's restart), with ``params`` changed."""
+        module, old, params_file = self.spawned[name]
+        self._spawn(module, name, {**old, **params}, params_file)
+
+    def kill(self, name: str) -> None:
+        """SIGKILL the process of node ``name`` (a crash: no hold, no last words)."""
+        proc = dict(self.procs)[name]
+        proc.kill()
+        proc.wait()
 
     def start(self) -> list[str]:
         """Spawn all processes; return the managed node names in activation order."""
         a = self.args
+        for module, name, params in self.launch.first:
+            self._spawn(module, name, params, "")
         self._spawn(RECORDER_MODULE, "recorder", {"bag": str(Path(a.bag).resolve())}, "recorder.yaml")
         managed: list[str] = []
         if a.mode == DISTRIBUTED:
@@ -136,7 +188,9 @@ class Bringup:
             self._spawn(CENTRAL_MODULE, "central_ctrl", {}, "centralized.yaml")
             managed.append("central_ctrl")
         self._spawn(PLANT_MODULE, "grid_sim", {"case": a.case, "mode": a.mode, "plant_model": a.plant,
-                                                  "periods": a.periods}, "grid_sim.yaml")
+                                                  "periods": a.periods, "first_period": a.first_period,
+                                                  "real_time_factor": a.real_time_factor},
+                    "grid_sim.yaml")
         managed.append("grid_sim")
         return managed
 
@@ -158,6 +212,10 @@ class Bringup:
         for name, proc in self.procs:
             if proc.poll() is None or name in self.reported_exits:
                 continue
+            if name in self.launch.tolerated_exits:
+                self.reported_exits.add(name)
+                print(f"bringup: {name} exited with code {proc.returncode}; the run goes on", file=sys.stderr)
+                continue
             if self.running and name not in ("grid_sim", "recorder"):
                 self.reported_exits.add(name)
                 print(f"bringup: {name} exited with code {proc.returncode} during the case; its BESS falls back "
@@ -172,6 +230,24 @@ class Bringup:
                 raise LaunchError(f"timed out after {timeout_s:.0f} s waiting for {what}")
             self._check_children()
             rclpy.spin_once(node, timeout_sec=0.05)
+            self._report_periods(node)
+
+    def _report_periods(self, node: Node) -> None:
+        """Hand each new period summary to ``launch.on_period`` (not re-entered: what it does spins too)."""
+        if self.launch.on_period is None or self._in_hook:
+            return
+        self._in_hook = True
+        try:
+            while self._reported_periods < len(self.summary_log):
+                self._reported_periods += 1
+                self.launch.on_period(self, node, self.summary_log[self._reported_periods - 1][1])
+        finally:
+            self._in_hook = False
+
+    def spin_for(self, node: Node, seconds: float) -> None:
+        """Spin ``node`` (and watch the children) for ``seconds`` of wall time."""
+        end = time.monotonic() + seconds
+        self._spin_until(node, lambda: time.monotonic() >= end, seconds + 1.0, "nothing")
 
     def change_state(self, node: Node, target: str, transition: int) -> None:
         client = node.create_client(ChangeState, f"{self.ns}/{target}/change_state")
@@ -206,8 +282,7 @@ class Bringup:
             t_active = time.monotonic()
             self.running = True
             self._lower_priority_of_non_round_processes()
-            self._spin_until(node, lambda: len(self.summaries) >= self.n_periods, self.args.timeout,
-                             "the last period summary")
+            self._spin_until(node, self._case_done, self.args.timeout, "the last period summary")
             t_done = time.monotonic()
             end = time.monotonic() + timing.DRAIN_S  # the recorder matches late publishers, drains the last messages
             while time.monotonic() < end:
@@ -224,9 +299,13 @@ class Bringup:
                 "iterations_max": int(max(iterations, default=0)),
                 "startup_s": round(t_active - t0, 3), "run_s": round(t_done - t_active, 3), "exit_codes": codes}
 
+    def _case_done(self) -> bool:
+        return self.launch.done(self) if self.launch.done else len(self.summaries) >= self.n_periods
+
     def _on_summary(self, msg: bytes) -> None:
         s = PeriodSummary.from_msg(msg, topics.PERIOD_SUMMARY)
         self.summaries[s.period] = s
+        self.summary_log.append((time.monotonic(), s))
 
     def stop(self) -> dict[str, int | None]:
         """SIGINT every child (recorder last) and wait; kill only what does not stop within STOP_TIMEOUT_S."""
@@ -253,7 +332,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--overwrite", action="store_true", help="replace an existing bag directory at --bag")
     ap.add_argument("--namespace", default="")
     ap.add_argument("--plant", choices=PLANT_MODELS, default="lindistflow")
-    ap.add_argument("--periods", type=int, default=0, help="run only the first N periods (0 = whole case)")
+    ap.add_argument("--periods", type=int, default=0, help="run only N periods (0 = the rest of the case)")
+    ap.add_argument("--first-period", type=int, default=0, help="start at this period of the case (default 0)")
+    ap.add_argument("--real-time-factor", type=float, default=0.0, help="0: lock-step, as fast as the rounds go "
+                    "(default); F > 0: a period lasts period_s / F wall seconds and closes on time")
     ap.add_argument("--config", default=str(DEFAULT_SYSTEM_FILE))
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds to wait for the case to finish")
     ap.add_argument("--keystore", default="", help="use this keystore (python -m bess_dist_ctrl.keys create DIR) "

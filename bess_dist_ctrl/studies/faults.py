@@ -12,8 +12,8 @@ over the PV peak (periods 690.. of the 24-hour case, 11:30 on).
 Each scenario is compared with the same periods without faults (``baseline_*``) and with every
 BESS in local fallback (``fallback_*``: the inverters' own volt-var, no controller at all).
 
-``ros`` (real processes, a fault relay, SIGKILL, network namespaces) is not built yet: the command
-says so and exits 2.
+``ros`` runs the scenarios with real processes (:mod:`bess_dist_ctrl.ros.campaign`); its rows get the
+same in-process references.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bess_dist_ctrl.control.injections import Injector, forged_packets, stranger_packets
 from bess_dist_ctrl.control.inprocess import zone_rounds
 from bess_dist_ctrl.control.rounds import ZoneRound
 from bess_msgs_py import topics
@@ -54,6 +55,7 @@ ROUND_DEADLINE_S = 2.0  # plant: wait for a round's setpoints, s
 RESEND_AFTER_S = 0.25  # plant: repeat a late round's opening messages every this long, s
 NEIGHBOUR_TIMEOUT_S = 1.0  # zone: wait for a neighbour's multipliers, s (below the plant's deadline)
 PLANT_TIMEOUT_S = 10.0  # zone: the plant's watchdog, s
+DEFAULT_PERIODS = {"inprocess": 60, "ros": 20}  # the stretch's default length per transport (ROS runs in wall time)
 PERIOD_CAP_S = 600.0  # virtual time after which a period that has not closed counts as stalled, s
 
 
@@ -69,8 +71,7 @@ class Schedule:
     silent_multipliers: int | None = None  # BESS node whose multipliers never arrive
     plant_down: tuple[int, float] | None = None  # (period, seconds the plant is away before it restarts)
     deactivate: tuple[int, int, int] | None = None  # (BESS node, deactivated at period, activated at period)
-    inject: Callable[[int, int], list[tuple[str, object, int | None]]] | None = None  # (period, iteration) ->
-    # [(topic, message or CDR bytes, unused)]
+    inject: Injector | None = None  # (period, iteration) -> [(topic, message or CDR bytes)] injected once a period
     authenticated: bool = False  # every round packet carries HMAC tags (bess_msgs_py.auth), checked on delivery
 
 
@@ -215,7 +216,7 @@ class SimulatedFeeder:
         start = self.now
         while self._closed is None:
             if s.inject is not None and not injected and self.plant_round.iteration >= 2:
-                for topic, message, _ in s.inject(t, self.plant_round.iteration):
+                for topic, message in s.inject(t, self.plant_round.iteration):
                     heapq.heappush(self._queue, (self.now + LATENCY_S, next(self._seq), topic, message))
                 injected = True
             if self._queue and self._queue[0][0] <= self.now + TICK_S:
@@ -287,46 +288,6 @@ def _minutes(cfg: SystemConfig, outcome: Outcome) -> tuple[float, float]:
             float(under_voltage(np.array(outcome.v_min_pu), cfg.v_lower_pu).sum() * per))
 
 
-def _forged(cfg: SystemConfig, kind: str) -> Callable[[int, int], list[tuple[str, object, int | None]]]:
-    """Packets a stranger injects once per period, keyed to the round under way or beyond it."""
-    victim, nb = 25, 21
-
-    def inject(t: int, k: int) -> list[tuple[str, object, int | None]]:
-        if kind == "future":
-            return [(topics.multipliers(nb), Multipliers(t, k + 40, 0.0, [19, 20], np.full(2, 0.05), np.zeros(2)),
-                     None),
-                    (topics.setpoint(victim), Setpoint(t + 3, 1, 0.0, 0.1, 0.0, 0.0, 0.0), None)]
-        if kind == "absurd":
-            return [(topics.multipliers(nb), Multipliers(t, k, 0.0, [19, 20], np.full(2, 1e6), np.full(2, -1e6)),
-                     None),
-                    (topics.setpoint(victim), Setpoint(t, k, 0.0, 50.0, 50.0, 0.0, 0.0), None)]
-        return [(topics.setpoint(victim), Setpoint(t, 0, 0.0, 50.0, 50.0, 0.0, 0.0), None)]  # forged hold
-
-    return inject
-
-
-def _stranger_packets(cfg: SystemConfig, kind: str) -> Callable[[int, int], list[tuple[str, object, int | None]]]:
-    """Well-formed packets keyed to the round under way, either unsigned or signed with an earlier run's keys
-    (as if replayed from its bag): a setpoint driving BESS 25 hard and a neighbour packet to zone 16."""
-    earlier: dict[str, Authenticator] = {}
-    if kind == "replayed":
-        directory = Path(tempfile.mkdtemp(prefix="bess_faults_earlier_"))
-        create_keystore(directory, feeder_links(cfg))
-        earlier = {n: Authenticator.load(directory, n) for n in ("bess_ctrl_25", "bess_ctrl_21")}
-
-    def inject(t: int, k: int) -> list[tuple[str, object, int | None]]:
-        sp = Setpoint(t, k, 0.0, 0.2, 0.15, 0.0, 0.0)
-        mm = Multipliers(t, k + 1, 0.0, [19], np.full(1, 0.05), np.zeros(1))
-        if kind == "unsigned":
-            return [(topics.setpoint(25), sp.to_cdr(), None), (topics.multipliers(21), mm.to_cdr(), None)]
-        return [(topics.setpoint(25), earlier["bess_ctrl_25"].sign(topics.setpoint(25), *sp.dims_and_data(),
-                                                                    [topics.PLANT_NODE]), None),
-                (topics.multipliers(21), earlier["bess_ctrl_21"].sign(topics.multipliers(21), *mm.dims_and_data(),
-                                                                       [topics.zone_node(16)]), None)]
-
-    return inject
-
-
 def scenarios(cfg: SystemConfig, periods: int) -> dict[str, Schedule]:
     """The campaign's scenarios (``periods`` long); BESS 21 is adjacent to 25 on the IEEE 37 zones."""
     third = max(periods // 3, 1)
@@ -337,12 +298,12 @@ def scenarios(cfg: SystemConfig, periods: int) -> dict[str, Schedule]:
         "drop_10pct": Schedule(drop=0.10),
         "delay_50ms": Schedule(delay_s=0.05),
         "duplicate_reorder": Schedule(duplicate=0.2, reorder_s=0.003),
-        "future_packet": Schedule(inject=_forged(cfg, "future")),
-        "absurd_values": Schedule(inject=_forged(cfg, "absurd")),
-        "forged_hold": Schedule(inject=_forged(cfg, "hold")),
+        "future_packet": Schedule(inject=forged_packets("future")),
+        "absurd_values": Schedule(inject=forged_packets("absurd")),
+        "forged_hold": Schedule(inject=forged_packets("hold")),
         "lifecycle_cycle": Schedule(deactivate=(21, third, third + 2)),
-        "unsigned_packet": Schedule(inject=_stranger_packets(cfg, "unsigned"), authenticated=True),
-        "replayed_packet": Schedule(inject=_stranger_packets(cfg, "replayed"), authenticated=True),
+        "unsigned_packet": Schedule(inject=stranger_packets(cfg, "unsigned"), authenticated=True),
+        "replayed_packet": Schedule(inject=stranger_packets(cfg, "replayed"), authenticated=True),
     }
 
 
@@ -359,14 +320,35 @@ def rejoin_periods(cfg: SystemConfig, schedule: Schedule, outcome: Outcome) -> i
     return len(outcome.modes) - back
 
 
+Minutes = tuple[float, float]  # (over, under) voltage minutes
+
+
+def reference_minutes(cfg: SystemConfig, periods: int, seed: int = 1) -> tuple[Minutes, Minutes]:
+    """(over, under) voltage minutes of the stretch's first ``periods`` periods without faults, and with every
+    BESS in local fallback (no controller at all)."""
+    return (_minutes(cfg, run(cfg, "baseline", Schedule(), periods, seed)),
+            _minutes(cfg, run(cfg, "fallback", Schedule(), periods, seed, with_zones=False)))
+
+
+def with_references(cfg: SystemConfig, rows: list[dict[str, object]], seed: int = 1) -> list[dict[str, object]]:
+    """Rows of another transport completed with the in-process references of their own periods."""
+    cache: dict[int, tuple[Minutes, Minutes]] = {}
+    for row in rows:
+        n = int(row["periods"])
+        if n not in cache:
+            cache[n] = reference_minutes(cfg, max(n, 1), seed)
+        baseline, fallback = cache[n]
+        row["baseline_overvoltage_minutes"], row["fallback_overvoltage_minutes"] = baseline[0], fallback[0]
+    return rows
+
+
 def campaign(cfg: SystemConfig, names: list[str], periods: int, seed: int) -> list[dict[str, object]]:
     """Run the named scenarios with their baseline and all-fallback references; JSON-ready rows."""
     table = scenarios(cfg, periods)
     unknown = [n for n in names if n not in table]
     if unknown:
         raise BessError(f"unknown scenario(s) {unknown}; expected some of {sorted(table)}")
-    baseline = _minutes(cfg, run(cfg, "baseline", Schedule(), periods, seed))
-    fallback = _minutes(cfg, run(cfg, "fallback", Schedule(), periods, seed, with_zones=False))
+    baseline, fallback = reference_minutes(cfg, periods, seed)
     rows = []
     for name in names:
         out = run(cfg, name, table[name], periods, seed)
@@ -382,28 +364,39 @@ def campaign(cfg: SystemConfig, names: list[str], periods: int, seed: int) -> li
     return rows
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m bess_dist_ctrl.faults``."""
+RosCampaign = Callable[[list[str], int, int, str], list[dict[str, object]]]
+
+
+def main(argv: list[str] | None = None, ros_campaign: RosCampaign | None = None,
+         ros_scenarios: Callable[[], list[str]] | None = None) -> int:
+    """Entry point of ``python -m bess_dist_ctrl.faults``; the entry module hands in the ROS campaign
+    (``ros_campaign(names, periods, seed, config)``) and its scenario names, which this layer cannot import."""
     ap = argparse.ArgumentParser(prog="python -m bess_dist_ctrl.faults", description=__doc__.splitlines()[0])
     ap.add_argument("--transport", choices=("inprocess", "ros"), default="inprocess",
-                    help="inprocess: the round machines over a simulated network (ros: not built yet)")
+                    help="inprocess: the round machines over a simulated network; ros: real processes, a fault "
+                         "relay, SIGKILL, network namespaces (bess_dist_ctrl.ros.campaign)")
     ap.add_argument("--scenario", nargs="+", default=None, metavar="NAME", help="scenarios to run (default: all)")
-    ap.add_argument("--periods", type=int, default=60, help="periods of the stretch from 11:30 (default 60)")
+    ap.add_argument("--periods", type=int, default=None,
+                    help=f"periods of the stretch from 11:30 (default {DEFAULT_PERIODS['inprocess']} in-process, "
+                         f"{DEFAULT_PERIODS['ros']} over ROS)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the fault schedule (default 1)")
     ap.add_argument("--config", default=None, help="system configuration (default config/system.yaml)")
     ap.add_argument("--json", action="store_true", help="print one JSON object {\"scenarios\": [...]}")
     args = ap.parse_args(argv)
-    if args.transport == "ros":
-        print("faults: --transport ros is not built yet (fault relay, SIGKILL, namespaces); use inprocess",
-              file=sys.stderr)
-        return 2
-    if args.periods < 1:
-        print(f"faults: --periods must be at least 1, got {args.periods}", file=sys.stderr)
+    periods = args.periods if args.periods is not None else DEFAULT_PERIODS[args.transport]
+    if periods < 1:
+        print(f"faults: --periods must be at least 1, got {periods}", file=sys.stderr)
         return 2
     try:
         cfg = load_system(args.config) if args.config else load_system()
-        names = args.scenario or list(scenarios(cfg, args.periods))
-        rows = campaign(cfg, names, args.periods, args.seed)
+        if args.transport == "ros":
+            if ros_campaign is None or ros_scenarios is None:
+                raise BessError("--transport ros needs the ROS campaign (run python -m bess_dist_ctrl.faults)")
+            rows = with_references(cfg, ros_campaign(args.scenario or ros_scenarios(), periods, args.seed,
+                                                     str(cfg.source)), args.seed)
+        else:
+            names = args.scenario or list(scenarios(cfg, periods))
+            rows = campaign(cfg, names, periods, args.seed)
     except BessError as err:
         print(f"faults: {err}", file=sys.stderr)
         return 2

@@ -297,7 +297,8 @@ def unmatched(needs: dict[Publisher, int], timeout_s: float) -> list[tuple[str, 
 def activate_when_matched(node: LifecycleNode, peers: dict[Publisher, int]) -> TransitionCallbackReturn:
     """``on_activate`` of a node that takes part in rounds: succeed once every
     publisher is matched by its ``peers`` (the plant, the neighbours) plus ``expected_recorders``
-    recorders, within ``match_timeout_s``; otherwise fail, naming the topic.
+    recorders (or the fault relay alone, on a relayed topic), within ``match_timeout_s``; otherwise fail,
+    naming the topic.
 
     The round topics are volatile, so a round message sent before a subscriber matched is lost to it.
     The peers and the recorder have created their subscriptions at configure, so only discovery can
@@ -305,7 +306,9 @@ def activate_when_matched(node: LifecycleNode, peers: dict[Publisher, int]) -> T
     """
     rec = int(node.get_parameter("expected_recorders").value)
     timeout_s = float(node.get_parameter("match_timeout_s").value)
-    short = unmatched({pub: n + rec for pub, n in peers.items()}, timeout_s)
+    # a publisher remapped to a fault relay's input has the relay as its one subscriber
+    short = unmatched({pub: 1 if topics.is_relayed(pub.topic_name) else n + rec for pub, n in peers.items()},
+                      timeout_s)
     if short:
         topic, got, n = short[0]
         node.get_logger().error(f"not activating: {topic}: {got} matched subscribers after {timeout_s:g} s, "

@@ -70,8 +70,11 @@ class GridSimNode(ManagedNode):
         self.declare_parameter("mode", DISTRIBUTED)
         self.declare_parameter("plant_model", "lindistflow")
         declare_number(self, "periods", 0, "periods to run (0 = the whole case)")
+        declare_number(self, "first_period", 0, "period of the case the run starts at (0 = its beginning)")
         declare_number(self, "round_deadline_s", timing.ROUND_DEADLINE_S,
                        "steady s a round waits for its setpoints before the missing BESS go to local fallback")
+        declare_number(self, "real_time_factor", 0.0, "0: lock-step, as fast as the rounds go; F > 0: a period "
+                       "lasts period_s / F steady seconds and closes on time")
         declare_number(self, "resend_after_s", timing.RESEND_AFTER_S,
                        "steady s after which a late round's opening messages go out again (below round_deadline_s)")
         self.round: PlantRound | None = None
@@ -85,8 +88,10 @@ class GridSimNode(ManagedNode):
             mode = choice_parameter(self, "mode", PLANT_MODES)
             model = choice_parameter(self, "plant_model", PLANT_MODELS)
             periods = integer_parameter(self, "periods")
+            first = integer_parameter(self, "first_period")
             deadline_s = seconds_parameter(self, "round_deadline_s", positive=True)
             resend_s = seconds_parameter(self, "resend_after_s", positive=True)
+            factor = seconds_parameter(self, "real_time_factor")  # a finite number >= 0 (not seconds, same check)
             if resend_s >= deadline_s:
                 raise ConfigError("parameter", "resend_after_s",
                                   f"expected below round_deadline_s ({deadline_s:g} s), got {resend_s:g}")
@@ -97,9 +102,13 @@ class GridSimNode(ManagedNode):
             senders = ({topics.setpoint(b): topics.CENTRAL_NODE if mode == CENTRALIZED else topics.zone_node(b)
                         for b in cfg.bess.nodes} if mode != NONE else {})
             self.wire = Wire(self, receivers, senders)
-            full = cfg.case_periods(case)
+            full = cfg.case_periods(case) - first
+            if full < 1:
+                raise ConfigError("parameter", "first_period", f"expected 0..{full + first - 1} for case {case}, "
+                                  f"got {first}")
             if periods > full:
-                raise ConfigError("parameter", "periods", f"expected 0..{full} for case {case}, got {periods}")
+                raise ConfigError("parameter", "periods", f"expected 0..{full} for case {case} from period {first}, "
+                                  f"got {periods}")
         except ConfigError as err:
             self.get_logger().error(str(err))
             return TransitionCallbackReturn.FAILURE
@@ -107,8 +116,9 @@ class GridSimNode(ManagedNode):
         self.n_periods = periods or full
         feeder = Feeder(cfg.buses)
         soc0 = cfg.static.soc_initial if case == "static" else cfg.day_soc_initial
-        settings = PlantRoundSettings.from_config(cfg, mode, self.n_periods, deadline_s, resend_s)
-        self.round = PlantRound(Plant(cfg, feeder, model, soc0), settings, lambda t: case_injections(cfg, case, t))
+        settings = PlantRoundSettings.from_config(cfg, mode, self.n_periods, deadline_s, resend_s, factor)
+        self.round = PlantRound(Plant(cfg, feeder, model, soc0), settings,
+                                lambda t: case_injections(cfg, case, first + t))
         self.neighbour_count = {m.bess_node: len(m.neighbour_zones) for m in build_zone_models(cfg, feeder)}
         e = self.entities
         self.diagnostics = DiagnosticsPublisher(self, e)
@@ -126,8 +136,12 @@ class GridSimNode(ManagedNode):
         self._start_timer = None
         self._pace_timer = None
         self._ready_since: float | None = None
+        self._next_start_s: float | None = None  # real time: steady s the next period begins
+        if factor > 0:
+            e.timer(timing.UNCONTROLLED_PACE_S, self._paced_start)
         self.report_authentication(self.wire, "move the batteries")
         self.get_logger().info(f"configured: case={case} mode={mode} plant={model} periods={self.n_periods} "
+                               f"from period {first} "
                                f"authentication={self.wire.authenticated}")
         return TransitionCallbackReturn.SUCCESS
 
@@ -155,6 +169,7 @@ class GridSimNode(ManagedNode):
         for b in self.cfg.bess.nodes:
             needs[topics.zone_measurement(b)] = rec + int(self.mode == DISTRIBUTED)
             needs[topics.battery_state(b)] = rec
+        needs = {t: 1 if topics.is_relayed(self.pubs[t].topic_name) else n for t, n in needs.items()}
         if not all(self.pubs[t].get_subscription_count() >= n for t, n in needs.items()):
             return False
         for b in self.cfg.bess.nodes if controllers else ():
@@ -188,6 +203,11 @@ class GridSimNode(ManagedNode):
         if self.active and self.round is not None and not self.round.done and not self.round.open:
             self._run(self.round.begin_period(time.monotonic()))
 
+    def _paced_start(self) -> None:
+        if self._next_start_s is not None and time.monotonic() >= self._next_start_s:
+            self._next_start_s = None
+            self._next_period()
+
     def _check_deadline(self) -> None:
         if self.active and self.round is not None:
             self._run(self.round.on_tick(time.monotonic()))
@@ -220,7 +240,12 @@ class GridSimNode(ManagedNode):
                 self.clock_pub.publish(clock)
             elif isinstance(action, PeriodClosed):
                 self._period_diagnostics(action)
-                if not action.last and self.mode != NONE:  # mode none is paced by its timer
+                if action.last or self.mode == NONE:  # mode none is paced by its timer
+                    continue
+                budget = self.round.settings.period_budget_s
+                if budget < float("inf"):  # real time: the next period begins when this one's time is up
+                    self._next_start_s = self.round.period_opened_s + budget
+                else:
                     self._next_period()
             elif isinstance(action, CaseComplete):
                 self._case_complete(action)
