@@ -28,6 +28,10 @@ class PowerFlowResult:
     loss_eq13_pu: float  # the paper's eq. (13): sum r P^2 + x Q^2 (V ~ 1)
     loss_physical_pu: float  # sum r (P^2 + Q^2) / V_sending^2
     sweeps: int
+    # active power the substation supplies into the feeder, so that supply + sum of injections = loss_physical_pu:
+    # DistFlow's root-branch flows (they carry the losses); LinDistFlow's flows are lossless, so its root flows
+    # plus loss_physical_pu
+    substation_p_pu: float
 
 
 def _losses(feeder: Feeder, p_branch: np.ndarray, q_branch: np.ndarray, v_sending: np.ndarray) -> tuple[float, float]:
@@ -44,7 +48,8 @@ def lindistflow(feeder: Feeder, p_inj: np.ndarray, q_inj: np.ndarray, v0: float)
     voltage = np.r_[v0, v]
     v_sending = voltage[feeder.parent_reduced + 1]
     eq13, physical = _losses(feeder, p_branch, q_branch, v_sending)
-    return PowerFlowResult(voltage, p_branch, q_branch, eq13, physical, 1)
+    supply = float(p_branch[feeder.parent_reduced < 0].sum()) + physical
+    return PowerFlowResult(voltage, p_branch, q_branch, eq13, physical, 1, supply)
 
 
 def distflow(feeder: Feeder, p_inj: np.ndarray, q_inj: np.ndarray, v0: float,
@@ -75,7 +80,8 @@ def distflow(feeder: Feeder, p_inj: np.ndarray, q_inj: np.ndarray, v0: float,
             q_branch = feeder.branch_flows(q_inj, x * current_sq)
             v_sending = voltage[feeder.parent_reduced + 1]
             eq13, physical = _losses(feeder, p_branch, q_branch, v_sending)
-            return PowerFlowResult(voltage, p_branch, q_branch, eq13, physical, sweep)
+            supply = float(p_branch[feeder.parent_reduced < 0].sum())
+            return PowerFlowResult(voltage, p_branch, q_branch, eq13, physical, sweep, supply)
     raise PowerFlowError(f"DistFlow sweep did not reach {tol_pu:g} p.u. in {max_sweeps} sweeps")
 
 

@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-STATIC_KEYS = {"ploss_pu", "ploss_physical_pu", "total_cost_pu", "ratio", "vmax_pu", "vmin_pu", "violation_fraction"}
+STATIC_KEYS = {"loss_eq13_pu", "loss_physical_pu", "loss_distflow_pu", "total_cost_pu", "ratio", "vmax_pu", "vmin_pu",
+               "violation_fraction"}
 
 
 def _run(*args: str) -> dict:
@@ -25,7 +26,7 @@ def test_static_json_has_every_field_and_the_paper_shape(tmp_path):
     assert "solve_ms" in out["centralized"]
     assert 0.27 <= out["no_control"]["violation_fraction"] <= 0.33
     assert out["centralized"]["violation_fraction"] == 0.0
-    assert out["centralized"]["ploss_pu"] < 0.5 * out["no_control"]["ploss_pu"]
+    assert out["centralized"]["loss_eq13_pu"] < 0.5 * out["no_control"]["loss_eq13_pu"]
     assert out["distributed"]["max_setpoint_gap_pu"] <= 1e-3
     lines = (tmp_path / "static_distributed_iterations.csv").read_text().splitlines()
     assert len(lines) == out["distributed"]["iterations"] + 1
@@ -36,7 +37,10 @@ def test_static_on_the_nonlinear_plant_reports_its_own_voltages():
     non = _run("static", "--plant", "distflow")
     assert non["plant"] == "distflow"
     assert non["no_control"]["vmax_pu"] != lin["no_control"]["vmax_pu"]
-    assert abs(non["no_control"]["ploss_physical_pu"] - lin["no_control"]["ploss_physical_pu"]) < 1e-12
+    assert abs(non["no_control"]["loss_distflow_pu"] - lin["no_control"]["loss_distflow_pu"]) < 1e-12
+    # on the DistFlow plant its own loss is the DistFlow loss; on LinDistFlow it is that of the linear flows
+    assert abs(non["no_control"]["loss_physical_pu"] - non["no_control"]["loss_distflow_pu"]) < 1e-12
+    assert abs(lin["no_control"]["loss_physical_pu"] - lin["no_control"]["loss_distflow_pu"]) > 1e-4
 
 
 def test_bad_config_path_gives_a_clear_error(tmp_path):

@@ -187,6 +187,7 @@ class DayRun:
     loss_eq13_pu: np.ndarray
     loss_physical_pu: np.ndarray
     regulation_cost_pu: np.ndarray
+    substation_p_pu: np.ndarray  # (T,) active power the substation supplies (PowerFlowResult.substation_p_pu)
     iterations: np.ndarray
     converged: np.ndarray
     voltage_pu: np.ndarray  # (T, n) every node voltage
@@ -206,7 +207,7 @@ def run_day(cfg: SystemConfig, mode: str, plant_model: str = "lindistflow", prog
     k = len(cfg.bess.nodes)
     out = {name: np.zeros((periods, k)) for name in ("p", "q")}
     soc = np.zeros((periods + 1, k))
-    scalars = {name: np.zeros(periods) for name in ("vmax", "vmin", "loss", "phys", "reg", "its", "conv")}
+    scalars = {name: np.zeros(periods) for name in ("vmax", "vmin", "loss", "phys", "reg", "sub", "its", "conv")}
     voltage = np.zeros((periods, cfg.buses.n_nodes))
     start = time.perf_counter()
     for t in range(periods):
@@ -216,6 +217,7 @@ def run_day(cfg: SystemConfig, mode: str, plant_model: str = "lindistflow", prog
         out["p"][t], out["q"][t], voltage[t] = outcome.p_pu, outcome.q_pu, v
         for name, value in (("vmax", v.max()), ("vmin", v.min()), ("loss", outcome.loss_eq13_pu),
                             ("phys", outcome.measurement.flow.loss_physical_pu), ("reg", outcome.regulation_cost_pu),
+                            ("sub", outcome.measurement.flow.substation_p_pu),
                             ("its", outcome.iterations), ("conv", outcome.converged)):
             scalars[name][t] = value
         if progress and (t % 30 == 29 or t == periods - 1):
@@ -226,7 +228,7 @@ def run_day(cfg: SystemConfig, mode: str, plant_model: str = "lindistflow", prog
         print(file=sys.stderr)
     soc[periods] = runner.plant.soc
     return DayRun(mode, out["p"], out["q"], soc, scalars["vmax"], scalars["vmin"], scalars["loss"], scalars["phys"],
-                  scalars["reg"], scalars["its"].astype(int), scalars["conv"].astype(bool), voltage,
+                  scalars["reg"], scalars["sub"], scalars["its"].astype(int), scalars["conv"].astype(bool), voltage,
                   time.perf_counter() - start)
 
 

@@ -29,15 +29,17 @@ def main() -> int:
     for name in STATIC_MODES:
         e = static[name]
         extra = f", {e['iterations']} iterations" if "iterations" in e else ""
-        print(f"  {name:>12}: Ploss {e['ploss_pu']:.5f} p.u., ratio {e['ratio']:.3f}, "
+        print(f"  {name:>12}: loss eq. 13 {e['loss_eq13_pu']:.5f} p.u., ratio {e['ratio']:.3f}, "
               f"Vmax {e['vmax_pu']:.4f}, violations {100 * e['violation_fraction']:.1f}%{extra}")
     print("== in-process 24-hour study", flush=True)
     day = day_study(cfg, "lindistflow", out / "day", progress=sys.stderr.isatty())
     (out / "day_summary.json").write_text(json.dumps(day, indent=2))
     for name in DAY_MODES:
         e = day[name]
-        print(f"  {name:>12}: {e['energy_loss_mwh']:.4f} MWh lost, {e['overvoltage_minutes']:g} min > 1.05 p.u., "
-              f"SoC {e['soc_min']:.2f}..{e['soc_max']:.2f}")
+        print(f"  {name:>12}: {e['energy_loss_eq13_mwh']:.4f} MWh lost (eq. 13), {e['overvoltage_minutes']:g} min > "
+              f"1.05 p.u., SoC {e['soc_min']:.2f}..{e['soc_max']:.2f}, "
+              f"BESS delivered {e['bess_net_energy_mwh']:.3f} MWh, "
+              f"substation supplied {e['substation_energy_mwh']:.3f} MWh")
     bags = []
     logs = out / "logs"
     logs.mkdir(exist_ok=True)

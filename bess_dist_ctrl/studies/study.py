@@ -2,7 +2,17 @@
 
 Prints one JSON object on stdout (progress goes to stderr). ``--plant distflow`` runs the studies
 on the nonlinear DistFlow plant; voltages and violations are then those of that plant.
-``--out DIR`` writes the per-period (day) or per-iteration (static) time series as CSV.
+``--variant stressed`` runs them with every PV at ``cases.stressed.pv_scale`` times its rating, where
+the upper voltage limit binds around noon. ``--out DIR`` writes the per-period (day) or
+per-iteration (static) time series as CSV.
+
+One name per quantity (the same as the bags' fields): ``loss_eq13`` is the paper's eq. (13),
+``r P^2 + x Q^2`` on the plant's flows (the controllers' objective); ``loss_physical`` the real-power
+loss of the plant model in use, ``r (P^2 + Q^2) / V^2`` on its flows; ``loss_distflow`` (static only)
+the real-power loss of the nonlinear DistFlow solution for the same setpoints (equal to
+``loss_physical`` on the DistFlow plant). Day energies: ``bess_net_energy_mwh`` is what the batteries
+delivered into the feeder (discharge positive), ``substation_energy_mwh`` what the substation
+supplied; with the net load they close the balance ``substation + BESS = net load + loss_physical``.
 """
 
 from __future__ import annotations
@@ -17,7 +27,7 @@ import numpy as np
 
 from bess_dist_ctrl.control.inprocess import DayRun, PeriodOutcome, run_day, run_static
 from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE, PAPER_EXACT, PLANT_MODELS
-from grid_sim_node.config import ConfigError, SystemConfig, load_system
+from grid_sim_node.config import ConfigError, SystemConfig, load_system, stressed_variant
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.limits import outside_band, over_voltage, under_voltage
 from grid_sim_node.numbering import reduced_index
@@ -33,7 +43,10 @@ def _violation_fraction(cfg: SystemConfig, voltage: np.ndarray) -> float:
     return float(outside_band(voltage, cfg.v_lower_pu, cfg.v_upper_pu).mean())
 
 
-def _physical_loss(cfg: SystemConfig, feeder: Feeder, outcome: PeriodOutcome) -> float:
+VARIANTS = ("config", "stressed")
+
+
+def _distflow_loss(cfg: SystemConfig, feeder: Feeder, outcome: PeriodOutcome) -> float:
     """Loss r(P^2+Q^2)/V^2 of the nonlinear DistFlow solution for the static case and these setpoints."""
     p, q = static_injections(cfg)
     idx = reduced_index(cfg.bess.nodes)
@@ -51,8 +64,9 @@ def static_study(cfg: SystemConfig, plant_model: str, out: Path | None = None) -
     for name, o in outcomes.items():
         v = o.measurement.voltage_pu
         entry: dict[str, Any] = {
-            "ploss_pu": o.loss_eq13_pu,
-            "ploss_physical_pu": _physical_loss(cfg, feeder, o),
+            "loss_eq13_pu": o.loss_eq13_pu,
+            "loss_physical_pu": o.measurement.flow.loss_physical_pu,
+            "loss_distflow_pu": _distflow_loss(cfg, feeder, o),
             "total_cost_pu": o.total_cost_pu,
             "ratio": o.total_cost_pu / o.loss_eq13_pu,
             "vmax_pu": float(v.max()),
@@ -86,10 +100,17 @@ def static_study(cfg: SystemConfig, plant_model: str, out: Path | None = None) -
 
 def _day_entry(cfg: SystemConfig, run: DayRun) -> dict[str, Any]:
     minutes_per_period = cfg.control.period_s / 60.0
+    to_mwh = cfg.control.period_h * cfg.base_mva
+    bess_mwh = run.p_pu.sum(axis=0) * to_mwh  # injection positive: energy delivered into the feeder
     return {
-        "energy_loss_mwh": float(run.loss_eq13_pu.sum() * cfg.control.period_h * cfg.base_mva),
-        "energy_loss_physical_mwh": float(run.loss_physical_pu.sum() * cfg.control.period_h * cfg.base_mva),
-        "max_ploss_pu": float(run.loss_eq13_pu.max()),
+        "energy_loss_eq13_mwh": float(run.loss_eq13_pu.sum() * to_mwh),
+        "energy_loss_physical_mwh": float(run.loss_physical_pu.sum() * to_mwh),
+        "max_loss_eq13_pu": float(run.loss_eq13_pu.max()),
+        "bess_net_energy_mwh": float(bess_mwh.sum()),
+        "bess_net_energy_by_bess_mwh": bess_mwh.tolist(),
+        "soc_start": run.soc[0].tolist(),
+        "soc_end": run.soc[-1].tolist(),
+        "substation_energy_mwh": float(run.substation_p_pu.sum() * to_mwh),
         "overvoltage_minutes": float(over_voltage(run.v_max_pu, cfg.v_upper_pu).sum() * minutes_per_period),
         "undervoltage_minutes": float(under_voltage(run.v_min_pu, cfg.v_lower_pu).sum() * minutes_per_period),
         "soc_min": float(run.soc.min()),
@@ -98,9 +119,11 @@ def _day_entry(cfg: SystemConfig, run: DayRun) -> dict[str, Any]:
     }
 
 
-def day_study(cfg: SystemConfig, plant_model: str, out: Path | None = None, progress: bool = True) -> dict[str, Any]:
-    """Run the 24-hour case for the three modes and return the JSON-ready summary."""
-    runs = {name: run_day(cfg, mode, plant_model, progress=progress) for name, mode in DAY_MODES.items()}
+def day_study(cfg: SystemConfig, plant_model: str, out: Path | None = None, progress: bool = True,
+              periods: int | None = None) -> dict[str, Any]:
+    """Run the 24-hour case (or its first ``periods``) for the three modes and return the JSON-ready summary."""
+    runs = {name: run_day(cfg, mode, plant_model, progress=progress, periods=periods)
+            for name, mode in DAY_MODES.items()}
     summary: dict[str, Any] = {"case": "day", "plant": plant_model, "periods": len(runs["no_bess"].v_max_pu)}
     for name, run in runs.items():
         summary[name] = _day_entry(cfg, run)
@@ -139,19 +162,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("case", choices=CASES)
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object (the default)")
     parser.add_argument("--plant", choices=PLANT_MODELS, default="lindistflow")
+    parser.add_argument("--variant", choices=VARIANTS, default="config",
+                        help="stressed: every PV at cases.stressed.pv_scale times its rating")
     parser.add_argument("--config", type=Path, default=None, help="system.yaml to use (default: config/system.yaml)")
     parser.add_argument("--out", type=Path, default=None, help="directory for CSV time series")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    parser.add_argument("--periods", type=int, default=None, help="day: only the first N control periods")
     args = parser.parse_args(argv)
     try:
         cfg = load_system(args.config) if args.config else load_system()
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.variant == "stressed":
+        cfg = stressed_variant(cfg)
     if args.case == "static":
         summary = static_study(cfg, args.plant, args.out)
     else:
-        summary = day_study(cfg, args.plant, args.out, progress=not args.quiet)
+        summary = day_study(cfg, args.plant, args.out, progress=not args.quiet, periods=args.periods)
+    summary["variant"] = args.variant
     print(json.dumps(summary))
     return 0
 

@@ -1,0 +1,69 @@
+"""Energy-honest day study (issue 11, items 5-6): what the batteries delivered, the SoC at both ends, the
+substation's supply, and the balance they close with the net load and the plant's loss."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bess_dist_ctrl.studies.study import DAY_MODES, day_study
+from grid_sim_node.scenario import period_injections
+
+ROOT = Path(__file__).resolve().parents[1]
+BALANCE_TOL_MWH = 1e-9
+PERIODS = {"lindistflow": 90, "distflow": 20}  # the first periods of the day (night: the batteries discharge)
+
+
+def _net_load_mwh(cfg, periods: int) -> float:
+    """Load minus PV over the first ``periods``, from the config's profiles (no BESS)."""
+    return float(sum(-period_injections(cfg, t)[0].sum() for t in range(periods))) * cfg.control.period_h * cfg.base_mva
+
+
+@pytest.mark.parametrize("plant", list(PERIODS))
+def test_day_energies_close_the_balance_and_match_the_soc(cfg, plant):
+    periods = PERIODS[plant]
+    summary = day_study(cfg, plant, progress=False, periods=periods)
+    capacity_mwh = cfg.bess.energy_capacity_puh * cfg.base_mva
+    net_load = _net_load_mwh(cfg, periods)
+    for name in DAY_MODES:
+        e = summary[name]
+        soc_start, soc_end = np.array(e["soc_start"]), np.array(e["soc_end"])
+        np.testing.assert_allclose(soc_start, cfg.day_soc_initial, rtol=0, atol=1e-15)
+        by_bess = np.array(e["bess_net_energy_by_bess_mwh"])
+        # Coulomb counting: what a battery delivered is what its SoC lost
+        np.testing.assert_allclose(by_bess, (soc_start - soc_end) * capacity_mwh, rtol=0, atol=BALANCE_TOL_MWH)
+        assert abs(e["bess_net_energy_mwh"] - by_bess.sum()) < BALANCE_TOL_MWH
+        # substation + BESS = net load + the real-power loss of the plant model in use
+        balance = e["substation_energy_mwh"] + e["bess_net_energy_mwh"] - net_load - e["energy_loss_physical_mwh"]
+        assert abs(balance) < BALANCE_TOL_MWH, (name, balance)
+    assert summary["no_bess"]["bess_net_energy_mwh"] == 0.0
+    assert summary["centralized"]["bess_net_energy_mwh"] > 0.0  # at night the batteries deliver energy
+
+
+def test_day_json_from_the_command_line_carries_the_energy_fields(cfg):
+    done = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.study", "day", "--json", "--quiet", "--periods", "5"],
+                          cwd=ROOT, capture_output=True, text=True, check=True)
+    out = json.loads(done.stdout)
+    assert out["periods"] == 5 and out["variant"] == "config"
+    for name in DAY_MODES:
+        e = out[name]
+        assert {"energy_loss_eq13_mwh", "energy_loss_physical_mwh", "bess_net_energy_mwh", "substation_energy_mwh",
+                "soc_start", "soc_end", "bess_net_energy_by_bess_mwh"} <= set(e)
+        assert len(e["soc_start"]) == len(e["soc_end"]) == len(e["bess_net_energy_by_bess_mwh"]) == len(cfg.bess.nodes)
+
+
+def test_stressed_static_study_holds_the_upper_limit(cfg):
+    """Item 0 in the studies: without control the stressed noon is far above the band, both controllers hold it."""
+    done = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.study", "static", "--variant", "stressed"],
+                          cwd=ROOT, capture_output=True, text=True, check=True)
+    out = json.loads(done.stdout)
+    assert out["variant"] == "stressed"
+    assert out["no_control"]["vmax_pu"] > cfg.v_upper_pu
+    assert abs(out["centralized"]["vmax_pu"] - cfg.v_upper_pu) < 1e-9  # binding, not merely below
+    assert abs(out["distributed"]["vmax_pu"] - cfg.v_upper_pu) < 10 * cfg.control.stop_voltage_change_pu
+    assert out["distributed"]["max_setpoint_gap_pu"] < 10 * cfg.control.stop_primal_residual_pu
