@@ -127,7 +127,8 @@ class Authenticator:
         key = self.keys.get(sender)
         if key is None:
             raise MessageRejected(topic, f"no key for the link {sender} -> {self.node}")
-        if not hmac.compare_digest(_digest(key, run_id, topic, dims, view.data), hexdigest):
+        # as bytes: compare_digest refuses str with non-ASCII characters, which a corrupted tag may hold
+        if not hmac.compare_digest(_digest(key, run_id, topic, dims, view.data).encode(), hexdigest.encode()):
             raise MessageRejected(topic, f"tag does not verify: not from {sender}, or altered on the way")
         return view
 

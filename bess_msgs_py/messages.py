@@ -84,12 +84,16 @@ def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> Label
     else:
         dims = tuple((d.label, int(d.size), int(d.stride)) for d in msg.layout.dim)
         data_offset, data = msg.layout.data_offset, np.asarray(msg.data, dtype=float)
-    plan = _block_plan(layout, cdr.without_tags(dims), tuple(allow_inf))
+    data_dims = cdr.without_tags(dims)
+    declared = sum(size for _, size, _ in data_dims)
+    if declared != len(data):  # before any allocation by the declared sizes: a forged size is not a memory bomb
+        raise MessageRejected(topic, f"wrong length: {len(data)} values where the layout declares {declared}")
+    plan = _block_plan(layout, data_dims, tuple(allow_inf))
     if isinstance(plan, str):
         raise MessageRejected(topic, plan)
-    slices, expected, must_be_finite = plan
-    if len(data) != expected or data_offset != 0:
-        raise MessageRejected(topic, f"wrong length: {len(data)} values for a layout of {expected}")
+    slices, _, must_be_finite = plan
+    if data_offset != 0:
+        raise MessageRejected(topic, f"layout data_offset is {data_offset}, expected 0")
     finite = np.isfinite(data)
     if not finite.all():
         if np.isnan(data).any():

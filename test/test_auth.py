@@ -122,3 +122,40 @@ def test_keys_cli_creates_a_keystore_and_refuses_to_overwrite(tmp_path):
     again = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.keys", "create", str(tmp_path / "ks")], cwd=ROOT,
                            capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "not empty" in again.stderr
+
+
+def test_every_corrupted_byte_of_a_packet_is_a_rejection_or_harmless_never_a_crash(keys):
+    """The fault relay's corrupt scenario found two crashes: a flipped byte inside a tag made it non-ASCII and
+    hmac.compare_digest raised TypeError (the plant died), and a flipped block size made the decoder allocate
+    gigabytes (the node was OOM-killed). Flip every byte of a signed and of an unsigned packet, one at a time,
+    to several values, under an address-space limit of 1 GiB more than now: each is rejected
+    (MessageRejected) or decodes to the very message sent (a flip in padding)."""
+    import random
+    import resource
+
+    directory, _ = keys
+    zone, plant = Authenticator.load(directory, "bess_ctrl_25"), Authenticator.load(directory, "grid_sim")
+    sp = Setpoint(3, 4, 180.004, -0.2, 0.05, 1e-6, 2e-4)
+    signed, plain = _signed(zone, SETPOINT_25, sp, ["grid_sim"]), sp.to_cdr()
+    rng = random.Random(5)
+    rejected = {True: 0, False: 0}
+    vm_kb = int(next(ln for ln in open("/proc/self/status") if ln.startswith("VmSize")).split()[1])
+    old = resource.getrlimit(resource.RLIMIT_AS)
+    resource.setrlimit(resource.RLIMIT_AS, (vm_kb * 1024 + 2**30, old[1]))
+    try:
+        for raw, authenticated in ((signed, True), (plain, False)):
+            for i in range(len(raw)):
+                for value in {raw[i] ^ 0xFF, rng.randrange(256), 0xC3, 0x80} - {raw[i]}:
+                    bad = bytearray(raw)
+                    bad[i] = value
+                    try:
+                        got = Setpoint.from_msg(plant.verify(SETPOINT_25, bytes(bad), "bess_ctrl_25")
+                                                if authenticated else bytes(bad), SETPOINT_25)
+                    except MessageRejected:
+                        rejected[authenticated] += 1
+                        continue
+                    if authenticated:
+                        assert got == sp, (i, value)  # what verifies is what was sent
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, old)
+    assert rejected[True] > 3 * len(signed) and rejected[False] > len(plain)  # the flips were seen
