@@ -113,6 +113,12 @@ def _stressed_noon(cfg: SystemConfig) -> OperatingPoint:
     return OperatingPoint(stressed, *static_injections(stressed), cfg.static.soc_initial * cfg.bess.energy_capacity_puh)
 
 
+def _noon_full(cfg: SystemConfig) -> OperatingPoint:
+    """The static case (the paper's noon) with every battery at its SoC ceiling: it cannot charge, so the
+    converters' reactive power has to hold the band."""
+    return OperatingPoint(cfg, *static_injections(cfg), cfg.bess.soc_max * cfg.bess.energy_capacity_puh)
+
+
 def _stressed_day_noon(cfg: SystemConfig) -> OperatingPoint:
     """Item 0: the stressed day's period at the static case's minute, SoC at the day's start value."""
     stressed = stressed_variant(cfg)
@@ -151,6 +157,7 @@ CASES = {
     "v_upper_flat": (lambda c, f: _past_voltage_limit(_noon(c), upper=True, fraction=0.05), {"v_upper"}),
     "v_lower_flat": (lambda c, f: _past_voltage_limit(_evening(c), upper=False, fraction=0.1), {"v_lower"}),
     "evening_low_source": (_evening_low_source, {"v_lower", "p_rating", "s_rating"}),
+    "noon_full_batteries": (lambda c, f: _noon_full(c), {"v_upper", "s_rating", "soc_ceiling"}),
     "stressed_static": (lambda c, f: _stressed_noon(c), {"v_upper", "p_rating", "s_rating"}),
     "stressed_day_noon": (lambda c, f: _stressed_day_noon(c), {"v_upper", "p_rating", "s_rating"}),
 }
@@ -190,12 +197,16 @@ def test_centralised_optimum_is_a_kkt_point_of_the_nodal_formulation_with_the_ex
     assert report.binding_families == CASES[name][1], (report.tight, report.binding)
 
 
-# The distributed controller does not converge at these two band-only points: the voltage profile is flat (small
+# The distributed controller does not converge at the two flat band-only points: the voltage profile is flat (small
 # injections, the source moved next to the limit), so many nearly parallel voltage rows are close to active and the
 # per-node dual steps oscillate (measured: setpoint gap 1e-2 p.u. after 300 and still after 3000 iterations, primal
 # residual 1e-2). The neighbouring fractions (v_upper 0.1, v_lower 0.05) converge. A controller defect found by
 # issue 11, reported there; strict, so the day it is fixed this test says so.
-NOT_CONVERGING = {"v_upper_flat", "v_lower_flat"}
+# noon_full_batteries (the paper's static case with every battery at its SoC ceiling, found by the property tests at
+# a neighbouring point): the config's 300 iterations end unconverged with a setpoint gap of 0.12 p.u.; 1000 times
+# tighter thresholds converge after 816 iterations to 1.4e-5. From a cold start only: the day's warm start and
+# momentum carried across minutes are not tried here.
+NOT_CONVERGING = {"v_upper_flat", "v_lower_flat", "noon_full_batteries"}
 
 
 def _tighter(cfg: SystemConfig) -> SystemConfig:

@@ -16,7 +16,7 @@ import os
 
 import nodal_qp as nq
 import numpy as np
-from hypothesis import HealthCheck, assume, event, given, settings
+from hypothesis import HealthCheck, Phase, assume, event, given, settings
 from hypothesis import strategies as st
 
 from bess_dist_ctrl.control.central_qp import CentralizedSolver
@@ -33,6 +33,10 @@ from grid_sim_node.scenario import injections
 settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("explore", deadline=None, print_blob=True, suppress_health_check=[HealthCheck.too_slow])
+# mutation testing (make mutation, with HYPOTHESIS_EXAMPLES_SCALE below 1): no shrinking, so a killed mutant costs
+# seconds
+settings.register_profile("mutation", derandomize=True, deadline=None, database=None,
+                          phases=[Phase.explicit, Phase.generate], suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 SCALE = float(os.environ.get("HYPOTHESIS_EXAMPLES_SCALE", "1"))
 
