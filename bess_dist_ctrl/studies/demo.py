@@ -1,6 +1,8 @@
 """``make demo``: the paper's studies in-process, then over ROS 2 with every run recorded, then the report.
 
-1. in-process static and 24-hour studies (JSON summaries into ``out/``);
+1. in-process static and 24-hour studies (JSON summaries into ``out/``), also of the stressed variant
+   (``cases.stressed`` in ``system.yaml``: PV at ``pv_scale`` times its rating, the upper voltage limit
+   binding around noon; ``out/stressed_*_summary.json``);
 2. the static and the 24-hour case over ROS 2 for distributed, centralised and no-BESS control,
    each recorded to ``bags/<case>_<mode>/`` by ``bess_dist_ctrl.bringup``;
 3. ``bess_dist_ctrl.compare`` over those bags: ``out/report/report.html``.
@@ -11,35 +13,42 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 from bess_dist_ctrl.studies.study import DAY_MODES, STATIC_MODES, day_study, static_study
 from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE
-from grid_sim_node.config import CONFIG_DIR, load_system
+from grid_sim_node.config import CONFIG_DIR, SystemConfig, load_system, stressed_variant
 
 ROOT = CONFIG_DIR.parent  # the checkout: bags/ and out/ live here
 
 
-def main() -> int:
-    cfg = load_system()
-    out = ROOT / "out"
-    out.mkdir(exist_ok=True)
-    print("== in-process static study", flush=True)
-    static = static_study(cfg, "lindistflow", out / "static")
-    (out / "static_summary.json").write_text(json.dumps(static, indent=2))
+def _in_process(cfg: SystemConfig, out: Path, prefix: str, title: str) -> None:
+    """The static and the 24-hour study of ``cfg`` in process: JSON summaries and CSV series into ``out``."""
+    print(f"== in-process static study{title}", flush=True)
+    static = static_study(cfg, "lindistflow", out / f"{prefix}static")
+    (out / f"{prefix}static_summary.json").write_text(json.dumps(static, indent=2))
     for name in STATIC_MODES:
         e = static[name]
         extra = f", {e['iterations']} iterations" if "iterations" in e else ""
         print(f"  {name:>12}: loss eq. 13 {e['loss_eq13_pu']:.5f} p.u., ratio {e['ratio']:.3f}, "
               f"Vmax {e['vmax_pu']:.4f}, violations {100 * e['violation_fraction']:.1f}%{extra}")
-    print("== in-process 24-hour study", flush=True)
-    day = day_study(cfg, "lindistflow", out / "day", progress=sys.stderr.isatty())
-    (out / "day_summary.json").write_text(json.dumps(day, indent=2))
+    print(f"== in-process 24-hour study{title}", flush=True)
+    day = day_study(cfg, "lindistflow", out / f"{prefix}day", progress=sys.stderr.isatty())
+    (out / f"{prefix}day_summary.json").write_text(json.dumps(day, indent=2))
     for name in DAY_MODES:
         e = day[name]
         print(f"  {name:>12}: {e['energy_loss_eq13_mwh']:.4f} MWh lost (eq. 13), {e['overvoltage_minutes']:g} min > "
               f"1.05 p.u., SoC {e['soc_min']:.2f}..{e['soc_max']:.2f}, "
               f"BESS delivered {e['bess_net_energy_mwh']:.3f} MWh, "
               f"substation supplied {e['substation_energy_mwh']:.3f} MWh")
+
+
+def main() -> int:
+    cfg = load_system()
+    out = ROOT / "out"
+    out.mkdir(exist_ok=True)
+    _in_process(cfg, out, "", "")
+    _in_process(stressed_variant(cfg), out, "stressed_", f" (stressed: PV at {cfg.stressed_pv_scale:g} x its rating)")
     bags = []
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
