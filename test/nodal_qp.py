@@ -124,6 +124,31 @@ def build(cfg: SystemConfig, p_base: np.ndarray, q_base: np.ndarray, energy_puh:
                    np.concatenate([[f] * len(h) for f, _, h, _ in rows]), np.concatenate([u for *_, u in rows]))
 
 
+def elastic(qp: NodalQP, penalty: float, curvature: float) -> NodalQP:
+    """``qp`` with the band made elastic: a slack ``s >= 0`` per node, ``V_lower - s <= V <= V_upper + s``, and
+    ``penalty * sum(s) + curvature / 2 * sum(s^2)`` added to the objective. ``z`` gets the slacks appended."""
+    m = qp.m
+    n_z = qp.hessian.shape[0]
+    band = np.isin(qp.family, ("v_upper", "v_lower"))
+    s_cols = sp.csr_matrix((np.full(int(band.sum()), -1.0), (np.flatnonzero(band), qp.unit[band])),
+                           shape=(len(qp.family), m))
+    g_in = sp.bmat([[qp.g_in, s_cols], [sp.csr_matrix((m, n_z)), -sp.identity(m)]], format="csr")
+    return NodalQP(qp.k, m, sp.block_diag([qp.hessian, curvature * sp.identity(m)], format="csr"),
+                   np.r_[qp.linear, np.full(m, penalty)], sp.hstack([qp.a_eq, sp.csr_matrix((qp.a_eq.shape[0], m))],
+                                                                   format="csr"),
+                   qp.b_eq, g_in, np.r_[qp.h_in, np.zeros(m)], np.r_[qp.family, ["slack"] * m],
+                   np.r_[qp.unit, np.arange(m)])
+
+
+def complete_elastic(qp: NodalQP, cfg: SystemConfig, p_bess: np.ndarray, q_bess: np.ndarray) -> np.ndarray:
+    """:func:`complete` for an :func:`elastic` problem: the slacks are the band violations."""
+    k, m = qp.k, qp.m
+    a = qp.a_eq.tocsc()[:, :2 * k + 3 * m]
+    rest = spsolve(a[:, 2 * k:], qp.b_eq - a[:, :k] @ p_bess - a[:, k:2 * k] @ q_bess)
+    v = rest[2 * m:]
+    return np.r_[p_bess, q_bess, rest, np.maximum(np.maximum(v - cfg.v_upper_pu, cfg.v_lower_pu - v), 0.0)]
+
+
 def complete(qp: NodalQP, p_bess: np.ndarray, q_bess: np.ndarray) -> np.ndarray:
     """The whole ``z`` for given BESS set-points: flows and voltages from the equality constraints."""
     k = qp.k

@@ -21,7 +21,7 @@ import nodal_qp as nq
 import numpy as np
 import pytest
 
-from bess_dist_ctrl.control.central_qp import CentralizedSolver
+from bess_dist_ctrl.control.central_qp import ELASTIC_CURVATURE, ELASTIC_PENALTY, CentralizedSolver
 from bess_dist_ctrl.control.inprocess import ModeRunner
 from bess_dist_ctrl.control.problem import period_problem
 from grid_sim_node.config import SystemConfig, stressed_variant
@@ -256,3 +256,30 @@ def test_the_kkt_check_rejects_a_point_off_the_optimum(points, feeder):
     report = nq.kkt(qp, nq.complete(qp, sol.p_pu + step, sol.q_pu))
     assert report.primal < PRIMAL_TOL_PU
     assert report.stationarity > 100 * STATIONARITY_TOL * report.gradient_scale
+
+
+def _infeasible_noon(cfg: SystemConfig) -> OperatingPoint:
+    """The static case with PV scaled past where even every BESS absorbing at full rating leaves a node above the
+    band (by a fifth of that scale): the hard problem is infeasible and the elastic formulation answers."""
+    p, q = static_injections(cfg)
+    p_pv = static_injections(dataclasses.replace(cfg, pv_rating_pu=0.0))[0]
+    energy = _reference_energy(cfg)
+    absorb_p, absorb_q = -cfg.bess.p_max_pu, -_q_limit(cfg)
+    qp_none = nq.build(cfg, p_pv, q, energy)
+    qp_pv = nq.build(cfg, p, q, energy)
+    v_none = qp_none.block(nq.complete(qp_none, absorb_p, absorb_q), "v")
+    rise = qp_pv.block(nq.complete(qp_pv, absorb_p, absorb_q), "v") - v_none  # voltage rise per unit of PV scale
+    scale = 1.2 * np.min((cfg.v_upper_pu - v_none)[rise > 0] / rise[rise > 0])
+    return OperatingPoint(cfg, p_pv + scale * (p - p_pv), q, energy)
+
+
+def test_elastic_solution_is_a_kkt_point_of_the_elastic_nodal_formulation(cfg, feeder):
+    point = _infeasible_noon(cfg)
+    sol = _central(point, feeder)
+    assert sol.elastic
+    qp = nq.elastic(nq.build(cfg, point.p_base, point.q_base, point.energy_puh), ELASTIC_PENALTY, ELASTIC_CURVATURE)
+    z = nq.complete_elastic(qp, cfg, sol.p_pu, sol.q_pu)
+    assert z[-qp.m:].max() > 1e3 * PRIMAL_TOL_PU  # the band is violated: infeasible indeed
+    report = nq.kkt(qp, z)
+    assert report.primal < PRIMAL_TOL_PU, report
+    assert report.stationarity < STATIONARITY_TOL * report.gradient_scale, report

@@ -28,6 +28,7 @@ from bess_dist_ctrl.control.problem import PeriodProblem
 from grid_sim_node.feeder import Feeder
 
 ELASTIC_PENALTY = 1.0e3  # cost per p.u. of voltage-limit violation when the hard problem is infeasible
+ELASTIC_CURVATURE = ELASTIC_PENALTY * 1e-3  # and a small quadratic cost 1/2 c s^2 on it: strictly convex
 
 
 @dataclass(frozen=True)
@@ -132,7 +133,7 @@ class CentralizedSolver:
         """Voltage rows become ``l - s <= V <= u + s`` with ``s >= 0`` penalised; P/Q/E stay hard."""
         m = self.feeder.m
         k2 = 2 * len(self.bess_index)
-        hessian = sp.block_diag([self.hessian, sp.identity(m) * ELASTIC_PENALTY * 1e-3], format="csc")
+        hessian = sp.block_diag([self.hessian, sp.identity(m) * ELASTIC_CURVATURE], format="csc")
         f = np.r_[data.linear, np.full(m, ELASTIC_PENALTY)]
         a = data.constraints
         voltage = a[:m]
