@@ -17,7 +17,7 @@ from setuptools.dist import Distribution
 PACKAGE = "bess_dist_ctrl"  # the ROS package name of package.xml
 HERE = Path(__file__).resolve().parent
 # what the code loads; config/tools/ (the scripts that made the data) is not installed
-CONFIG_PATTERNS = {"config": ("*.yaml", "*.csv"), "config/ros": ("*.yaml",)}
+CONFIG_PATTERNS = {"config": ("*.yaml", "*.csv"), "config/ros": ("*.yaml", "*.xml")}
 
 
 class TextRequiresPython(Distribution):

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def ros_env(domain_id: int | None = None) -> dict[str, str]:
     """Environment of a test process: its own domain, discovery on this machine only."""
     env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(domain_id if domain_id is not None else 40 + random.randint(1, 100))
+    env["ROS_DOMAIN_ID"] = str(domain_id if domain_id is not None else random.randint(1, 101))
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["PYTHONPATH"] = str(ROOT)
     return env

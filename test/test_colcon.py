@@ -38,6 +38,7 @@ from grid_sim_node import config as config_module
 from grid_sim_node.config import load_system
 
 PACKAGE = "bess_dist_ctrl"
+CONFIG_GLOBS = ("config/*.yaml", "config/*.csv", "config/ros/*.yaml", "config/ros/*.xml")  # what setup.py installs
 EXECUTABLES = ("grid_sim", "bess_ctrl", "central_ctrl", "recorder", "bringup", "compare", "replay", "study")
 MANAGED = {"grid_sim": [], "bess_ctrl": ["-p", "bess_node:=9"], "central_ctrl": []}  # executable -> extra args
 RUN_DEPENDENCIES = {"rclpy", "std_msgs", "sensor_msgs", "diagnostic_msgs", "rosgraph_msgs", "lifecycle_msgs",
@@ -107,8 +108,7 @@ def test_build_installs_an_ament_package(workspace: Workspace, monkeypatch: pyte
     assert manifest.name == PACKAGE and manifest.package_format == 3
     assert manifest.get_build_type() == "ament_python"
     assert RUN_DEPENDENCIES <= {d.name for d in manifest.exec_depends}
-    wanted = {p.relative_to(ROOT) for pattern in ("config/*.yaml", "config/*.csv", "config/ros/*.yaml")
-              for p in ROOT.glob(pattern)}
+    wanted = {p.relative_to(ROOT) for pattern in CONFIG_GLOBS for p in ROOT.glob(pattern)}
     installed = {p.relative_to(share) for p in (share / "config").rglob("*") if p.is_file()}
     assert wanted and installed == wanted
     for rel in wanted:
@@ -263,6 +263,5 @@ def test_wheel_gives_pip_users_the_same_scripts_and_config(tmp_path: Path) -> No
     assert scripts == tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
     assert set(scripts) == set(EXECUTABLES)
     data = {n.split(".data/data/", 1)[1] for n in names if ".data/data/" in n}
-    wanted = {f"share/{PACKAGE}/{p.relative_to(ROOT)}" for pattern in ("config/*.yaml", "config/*.csv",
-                                                                       "config/ros/*.yaml") for p in ROOT.glob(pattern)}
+    wanted = {f"share/{PACKAGE}/{p.relative_to(ROOT)}" for pattern in CONFIG_GLOBS for p in ROOT.glob(pattern)}
     assert data == wanted | {f"share/{PACKAGE}/package.xml", f"share/ament_index/resource_index/packages/{PACKAGE}"}

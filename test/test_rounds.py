@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from bess_dist_ctrl.control.inprocess import ModeRunner, run_static
-from bess_dist_ctrl.control.rounds import NeighboursMissing, ZonePeriodReport
+from bess_dist_ctrl.control.rounds import NeighboursMissing, PlantLost, ZonePeriodReport
 from bess_msgs_py import topics
 from bess_msgs_py.errors import ProtocolError
 from bess_msgs_py.messages import Multipliers, Setpoint, ZoneMeasurement
@@ -163,6 +163,9 @@ def test_zone_rejects_foreign_stale_and_out_of_round_measurements(cfg):
     (rej,) = zone.on_measurement(absurd, 0.0)
     assert isinstance(rej, Rejected) and "plausible" in rej.reason
     assert zone.rejected == 4
+    zone.authenticated = True  # a verified tag: the zone lost track of its plant and follows it
+    jumped = zone.on_measurement(ahead, 0.0)
+    assert zone.period == 3 and not [a for a in jumped if isinstance(a, Rejected)]
 
 
 def test_zone_waits_for_its_neighbours_then_passes_a_silent_one_over_at_the_deadline(cfg):
@@ -288,3 +291,23 @@ def test_when_every_bess_is_in_fallback_a_controller_that_speaks_between_periods
     second = plant.begin_period(0.2)
     assert plant.open and not [a for a in second if isinstance(a, PeriodClosed)]  # it waits for BESS 9 again
     assert 10 in plant.fallback and 9 not in plant.fallback  # only the one that spoke
+
+
+def test_a_zone_that_lost_its_plant_skips_a_backlog_and_follows_the_newest_measurement(cfg):
+    """After a partition heals, the plant's queued measurements of the periods the zone missed may arrive
+    first; within catch_up_s the zone keeps only the newest and begins there, it does not replay the rest."""
+    runner = _runner(cfg)
+    zone = _zone(runner, 9)
+    zone.plant_timeout_s, zone.catch_up_s = 4.0, 0.3
+    m0 = _first_measurement(runner, 9)
+    zone.on_measurement(m0, 0.0)
+    assert [type(a) for a in zone.on_tick(5.0)] == [PlantLost] and zone.plant_lost
+    backlog = [dataclasses.replace(m0, period=p, iteration=k) for p in (1, 2, 3) for k in (0, 1)]
+    newest = dataclasses.replace(m0, period=6, iteration=2)
+    for m in [*backlog[:3], newest, *backlog[3:]]:
+        assert zone.on_measurement(m, 6.0) == []  # collected, not acted on
+    assert zone.on_tick(6.2) == [] and zone.period == 0  # still collecting
+    followed = zone.on_tick(6.31)
+    assert zone.period == 6 and not zone.plant_lost and zone.waiting == 3
+    assert [a.message.period for a in followed if isinstance(a, Send)] == [6]
+    assert zone.stats["skipped_rounds"] == 2 and zone.rejected == 0

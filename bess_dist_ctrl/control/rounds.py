@@ -24,8 +24,13 @@ Zone round (the plant decides when a period ends):
 Faults: a zone that starts (or restarts) in the middle of a period, or whose period start was lost,
 begins the period from the first measurement of it that it hears (each carries the period's data)
 and answers from that round on; a lost measurement is skipped the same way. A plant silent for
-``plant_timeout_s`` is reported once (:class:`PlantLost`); the zone then follows the next
-measurement it hears, whatever its period (a restarted plant). A neighbour packet with a value
+``plant_timeout_s`` is reported once (:class:`PlantLost`); the zone then follows the newest
+measurement it hears within ``catch_up_s`` of the first (the next one, if 0), whatever its period (a
+restarted plant, or a healed partition whose backlog arrives first). A measurement keyed beyond the next
+period is rejected, and so is a neighbour packet, unless its tag proved it the sender's
+(``authenticated``): then this zone lost track of the plant (a partition, a backlog delivered
+late) and catches up with it.
+A neighbour packet with a value
 beyond :class:`DualBounds` is rejected, the zone's own dual iterate is kept inside them, and a
 non-finite figure never leaves the zone.
 """
@@ -153,6 +158,8 @@ class ZoneRound:
     active: bool = True
     bounds: DualBounds = field(default_factory=DualBounds)
     plant_timeout_s: float = math.inf
+    authenticated: bool = False  # every packet it acts on carries a verified tag from its sender (bess_msgs_py.auth)
+    catch_up_s: float = 0.0  # a plant heard again after it was lost: collect this long, then follow the newest, s
     agent: ZoneAgent = field(init=False)
 
     def __post_init__(self) -> None:
@@ -180,6 +187,7 @@ class ZoneRound:
         self._heard_plant_s: float | None = None  # steady-clock time of the last measurement
         self.plant_lost = False
         self._answer: list[Send] = []  # what this zone sent for the measurement it answered last
+        self._catch_up: tuple[float, ZoneMeasurement] | None = None  # (until, newest measurement) after a loss
 
     # --- lifecycle events --------------------------------------------------------------------------
     def activate(self) -> list:
@@ -203,6 +211,8 @@ class ZoneRound:
             return []
         topic = topics.zone_measurement(self.bess_node)
         if m.zone_nodes == self.zone_nodes and self.plant_lost:
+            if self.catch_up_s > 0:  # what arrives first may be a backlog (a healed partition): wait for the newest
+                return self._catch_up_with(m, now_s)
             self._follow_new_run()  # the plant is back, maybe restarted: follow it into its run
         try:
             if m.zone_nodes != self.zone_nodes:
@@ -211,7 +221,7 @@ class ZoneRound:
             if not (PLAUSIBLE_VOLTAGE_PU[0] <= v.min() and v.max() <= PLAUSIBLE_VOLTAGE_PU[1]):
                 raise MessageRejected(topic, f"voltage outside the plausible {PLAUSIBLE_VOLTAGE_PU} p.u.")
             starts = m.period > self.period
-            if starts and self.period >= 0 and m.period > self.period + 1:
+            if starts and self.period >= 0 and m.period > self.period + 1 and not self.authenticated:
                 raise MessageRejected(topic, f"keyed to period {m.period}, beyond the next one ({self.period + 1})")
             if not starts and (m.period, m.iteration + 1) == (self.period, self.waiting):
                 self._heard_plant_s = now_s  # the plant repeats the round it waits for: answer it again
@@ -267,7 +277,7 @@ class ZoneRound:
                     or max(map(abs, mm.rho.tolist())) > rho_bound):
                 raise MessageRejected(topic, "multipliers beyond the bounds of the problem "
                                       f"(|nu - dT kappa| <= {nu_bound:.3g}, |rho| <= {rho_bound:.3g})")
-            if self.period >= 0 and mm.period > self.period + 1:
+            if self.period >= 0 and mm.period > self.period + 1 and not self.authenticated:
                 raise MessageRejected(topic, f"keyed to period {mm.period}, beyond the next one ({self.period + 1})")
             if mm.iteration > self.stop.max_iterations + 1:
                 raise MessageRejected(topic, f"keyed to iteration {mm.iteration}, beyond the cap of a period "
@@ -287,6 +297,10 @@ class ZoneRound:
     def on_tick(self, now_s: float) -> list:
         """Deadline checks: the plant's watchdog, and neighbours silent for ``neighbour_timeout_s`` since the
         measurement are passed over."""
+        if self._catch_up is not None and now_s >= self._catch_up[0]:
+            newest = self._catch_up[1]
+            self._follow_new_run()
+            return self.on_measurement(newest, now_s)
         if not self.active or self.period < 0:
             return []
         heard = self._heard_plant_s
@@ -315,7 +329,16 @@ class ZoneRound:
         """Forget the round state of the lost plant's run (the multipliers stay: a warm start)."""
         self.period, self.waiting, self._computed = -1, 0, None
         self._packets, self._silent, self._answer = {}, set(), []
-        self.plant_lost = False
+        self.plant_lost, self._catch_up = False, None
+
+    def _catch_up_with(self, m: ZoneMeasurement, now_s: float) -> list:
+        """The plant is heard again after it was lost: keep the newest measurement of the next ``catch_up_s``
+        (on_tick then follows it), so a backlog delivered after a partition is skipped, not replayed."""
+        if self._catch_up is None:
+            self._catch_up = (now_s + self.catch_up_s, m)
+        elif (m.period, m.iteration) > (self._catch_up[1].period, self._catch_up[1].iteration):
+            self._catch_up = (self._catch_up[0], m)
+        return []
 
     def _begin_period(self, m: ZoneMeasurement) -> None:
         self.data = self.limits.period_data(m.p_base_pu, m.q_base_pu, m.energy_puh)

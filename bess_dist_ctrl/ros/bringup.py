@@ -48,6 +48,8 @@ from grid_sim_node.ros.common import ROUND_QOS
 
 ROOT = Path(__file__).resolve().parents[2]  # holds the Python packages: the checkout or an install's site-packages
 PARAMS_DIR = CONFIG_DIR / "ros"
+FASTDDS_PROFILES = PARAMS_DIR / "fastdds_profile.xml"  # Fast DDS defaults of every node bringup starts
+FASTDDS_PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"  # the variable Fast DDS 2.x (Jazzy) reads
 RECORDER_NICE = 10
 ZONE_MODULE = "bess_dist_ctrl"  # the documented entry points (python -m ...)
 CENTRAL_MODULE = "bess_dist_ctrl.centralized"
@@ -152,6 +154,7 @@ class Bringup:
             base.update(self.auth_params)
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        env.setdefault(FASTDDS_PROFILES_ENV, str(FASTDDS_PROFILES))  # RTPS heartbeats: see the file
         env.update(L.for_node(L.env, name) or {})
         cmd = node_command(module, name, self.ns, {**base, **params, **(L.for_node(L.params, name) or {})},
                            params_file)

@@ -134,7 +134,8 @@ class ScenarioRun:
         L.params["controllers"] = {"plant_timeout_s": PLANT_TIMEOUT_S}
         L.params[topics.PLANT_NODE] = {"resend_after_s": RESEND_AFTER_S}
         if sc.relay is not None:  # every sender's round topics go to the relay (the feeder runs in no namespace)
-            L.first.append((RELAY_MODULE, topics.FAULT_RELAY_NODE, {**sc.relay, "seed": self.seed}))
+            L.first.append((RELAY_MODULE, topics.FAULT_RELAY_NODE,
+                            {**sc.relay, "seed": self.seed, "report_file": str(self._relay_report())}))
             nodes = self.cfg.bess.nodes
             L.remaps[topics.PLANT_NODE] = [f"{t}:={topics.relayed('/' + t)}"
                                            for t in map(topics.zone_measurement, nodes)]
@@ -198,11 +199,15 @@ class ScenarioRun:
 
     def _partition(self, b: Bringup, node: Node) -> None:
         self.events["link_down"] = time.monotonic()
+        print(f"campaign: link {self.link} down at {time.time():.3f}, after period {len(b.summary_log) - 1}",
+              file=sys.stderr, flush=True)
         subprocess.run(["ip", "link", "set", self.link, "down"], check=True)
         b.spin_for(node, PARTITION_S)
         subprocess.run(["ip", "link", "set", self.link, "up"], check=True)
         self.events["link_up"] = time.monotonic()
         self.rejoined_at = len(b.summary_log)
+        print(f"campaign: link {self.link} up at {time.time():.3f}, after period {len(b.summary_log) - 1}",
+              file=sys.stderr, flush=True)
 
     def _inject(self, node: Node, period: int) -> None:
         for topic, message in self.injector(period, 2):
@@ -247,6 +252,8 @@ class ScenarioRun:
             "authentication": self.sc.authentication}
         if lost_s is not None:
             row["bag_lost_s"] = round(lost_s, 3)
+        if self._relay_report().exists():
+            row["relay"] = json.loads(self._relay_report().read_text())
         if error:
             row["error"] = error
         return row
@@ -268,6 +275,9 @@ class ScenarioRun:
             if all(modes[t][z] == OPTIMISED for z in units):
                 return t - back
         return len(modes) - back
+
+    def _relay_report(self) -> Path:
+        return self.bag.with_name(self.bag.name + "_relay.json")
 
     def _recovered(self) -> Path:
         return self.bag.with_name(self.bag.name + "_recovered")
@@ -360,7 +370,7 @@ def campaign(names: list[str], periods: int, seed: int, config: str | None = Non
     if unknown:
         raise BessError(f"unknown scenario(s) {unknown}; expected some of {sorted(table)}")
     rows = []
-    domains = random.Random(seed).sample(range(1, 102), len(names))
+    domains = random.SystemRandom().sample(range(1, 102), len(names))  # no two runs of the campaign share one
     with tempfile.TemporaryDirectory(prefix="bess_campaign_") as work:
         for name, domain in zip(names, domains, strict=True):
             env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")

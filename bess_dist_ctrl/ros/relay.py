@@ -11,19 +11,21 @@ Parameters (all checked at start; a bad value names the parameter): ``bess_nodes
 from the configuration when empty), ``drop`` (probability a message is lost), ``duplicate``
 (probability it is delivered twice), ``delay_s`` (extra latency, s), ``reorder_s`` (random extra
 latency up to this, s: messages overtake each other), ``corrupt`` (probability one payload byte is
-flipped), ``silent_multipliers`` (BESS nodes whose multiplier packets never arrive), ``seed``.
-Counts of what it did go to stderr at exit. Not a managed node: it runs from start to stop, like a
-cable.
+flipped), ``silent_multipliers`` (BESS nodes whose multiplier packets never arrive), ``seed``,
+``report_file`` (where the counts of what it did are written as JSON at exit; they go to stderr
+too). Not a managed node: it runs from start to stop, like a cable.
 """
 
 from __future__ import annotations
 
 import heapq
 import itertools
+import json
 import math
 import random
 import sys
 import time
+from pathlib import Path
 
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
@@ -49,6 +51,7 @@ class FaultRelay(Node):
             self.declare_parameter(name, 0.0)
         self.declare_parameter("silent_multipliers", [0])
         self.declare_parameter("seed", 1)
+        self.declare_parameter("report_file", "")
         self.settings = {name: self._number(name, 1.0 if name in PROBABILITIES else math.inf)
                          for name in (*PROBABILITIES, *SECONDS)}
         nodes = [int(b) for b in self.get_parameter("bess_nodes").value if int(b) > 0]
@@ -111,6 +114,9 @@ class FaultRelay(Node):
     def close(self) -> None:
         """What the relay did, on stderr (called by run_node before the node is destroyed)."""
         print(f"fault_relay: {self.counts}", file=sys.stderr, flush=True)
+        report = str(self.get_parameter("report_file").value)
+        if report:
+            Path(report).write_text(json.dumps(self.counts))
 
 
 def _flip_one_byte(raw: bytes, rng: random.Random) -> bytes:

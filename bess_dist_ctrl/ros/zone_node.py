@@ -66,6 +66,9 @@ class ZoneControllerNode(ManagedNode):
                        "steady s before a silent neighbour's last packet stands in (below the plant's deadline)")
         declare_number(self, "plant_timeout_s", timing.PLANT_TIMEOUT_S,
                        "steady s without a measurement before the plant is reported lost (ERROR)")
+        declare_number(self, "catch_up_s", timing.CATCH_UP_S,
+                       "steady s a zone collects measurements of a plant heard again after it was lost, then "
+                       "follows the newest (a backlog after a partition is skipped)")
         self.round: ZoneRound | None = None
 
     # --- lifecycle ---------------------------------------------------------------------------------
@@ -78,6 +81,7 @@ class ZoneControllerNode(ManagedNode):
             mode = choice_parameter(self, "mode", ZONE_MODES)
             timeout_s = seconds_parameter(self, "neighbour_timeout_s", positive=True)
             plant_timeout_s = seconds_parameter(self, "plant_timeout_s", positive=True)
+            catch_up_s = seconds_parameter(self, "catch_up_s")
         except ConfigError as err:
             self.get_logger().error(str(err))
             return TransitionCallbackReturn.FAILURE
@@ -85,7 +89,8 @@ class ZoneControllerNode(ManagedNode):
         feeder = Feeder(cfg.buses)
         self.round = ZoneRound(model, step_rule(cfg, mode), ZoneLimits.from_config(model, cfg), cfg.bess.nodes,
                                cfg.control.stop_rule, timeout_s, active=False,
-                               bounds=DualBounds.from_config(cfg, feeder), plant_timeout_s=plant_timeout_s)
+                               bounds=DualBounds.from_config(cfg, feeder), plant_timeout_s=plant_timeout_s,
+                               catch_up_s=catch_up_s)
         self.rejections = RejectionLog(self)
         try:
             neighbours = self.round.neighbours
@@ -98,6 +103,7 @@ class ZoneControllerNode(ManagedNode):
             self.entities.destroy()
             self.round = None
             return TransitionCallbackReturn.FAILURE
+        self.round.authenticated = self.wire.authenticated
         e = self.entities
         self.diagnostics = DiagnosticsPublisher(self, e)
         self.pubs = {t: e.publisher(Float64MultiArray, t, ROUND_QOS)

@@ -55,6 +55,7 @@ ROUND_DEADLINE_S = 2.0  # plant: wait for a round's setpoints, s
 RESEND_AFTER_S = 0.25  # plant: repeat a late round's opening messages every this long, s
 NEIGHBOUR_TIMEOUT_S = 1.0  # zone: wait for a neighbour's multipliers, s (below the plant's deadline)
 PLANT_TIMEOUT_S = 10.0  # zone: the plant's watchdog, s
+CATCH_UP_S = 0.3  # zone: after a lost plant, follow its newest measurement of this long, s
 DEFAULT_PERIODS = {"inprocess": 60, "ros": 20}  # the stretch's default length per transport (ROS runs in wall time)
 PERIOD_CAP_S = 600.0  # virtual time after which a period that has not closed counts as stalled, s
 
@@ -105,6 +106,7 @@ class SimulatedFeeder:
         if with_zones:
             for z in zone_rounds(cfg, self.feeder, DISTRIBUTED):
                 z.neighbour_timeout_s, z.plant_timeout_s = NEIGHBOUR_TIMEOUT_S, PLANT_TIMEOUT_S
+                z.authenticated, z.catch_up_s = schedule.authenticated, CATCH_UP_S
                 self.zones[z.bess_node] = z
         self.neighbours_of = {b: [nb for nb, z in self.zones.items() if z is not None and b in z.neighbours]
                               for b in cfg.bess.nodes}
@@ -240,6 +242,7 @@ class SimulatedFeeder:
             if t == restarted:
                 fresh = next(z for z in zone_rounds(self.cfg, self.feeder, DISTRIBUTED) if z.bess_node == bess)
                 fresh.neighbour_timeout_s, fresh.plant_timeout_s = NEIGHBOUR_TIMEOUT_S, PLANT_TIMEOUT_S
+                fresh.authenticated, fresh.catch_up_s = s.authenticated, CATCH_UP_S
                 self.zones[bess] = fresh  # a fresh process: cold multipliers, no period yet
         if s.deactivate is not None:
             bess, off, on = s.deactivate

@@ -9,3 +9,4 @@
     mode: distributed           # distributed (accelerated steps) | paper_exact
     neighbour_timeout_s: 1.0    # steady-clock wait before using a silent neighbour's last packet (< round_deadline_s)
     plant_timeout_s: 10.0       # steady-clock wait for a measurement before the plant is reported lost (ERROR)
+    catch_up_s: 0.3             # a plant heard again: follow its newest measurement of this long (skips a backlog)

@@ -14,6 +14,7 @@ NEIGHBOUR_TIMEOUT_S = 1.0  # a zone passes over a neighbour silent for this long
 ROUND_DEADLINE_S = 2.0  # the plant closes a round without the setpoints still missing after this (fallback)
 RESEND_AFTER_S = 0.25  # the plant repeats a late round's opening messages every this long (below ROUND_DEADLINE_S)
 PLANT_TIMEOUT_S = 10.0  # a controller that hears no measurement for this long reports the plant lost
+CATCH_UP_S = 0.3  # a plant heard again: its newest measurement within this is followed (> RESEND_AFTER_S)
 DIAGNOSTICS_PERIOD_S = 1.0  # at most one OK diagnostics report per this wall time (diagnostic_updater's 1 Hz)
 
 # fixed polling periods (steady clock, s)
