@@ -63,6 +63,13 @@ def mac_cost_us(n: int = 20000) -> dict[str, float]:
             "mac_verify_us": round(1e6 * (t3 - t2) / n, 2)}
 
 
+def cpu_by_role(cpu: dict[str, float]) -> dict[str, float]:
+    """CPU seconds per process, the controllers summed into one figure."""
+    out = {n: c for n, c in cpu.items() if not n.startswith("bess_ctrl_")}
+    out["controllers"] = round(sum(c for n, c in cpu.items() if n.startswith("bess_ctrl_")), 2)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--periods", type=int, default=1440, help="periods of the day case (1440 = 24 h)")
@@ -105,6 +112,8 @@ def main() -> int:
         "day_in_process_s": round(ref_day.seconds, 3),
         "day_without_authentication_s": day_plain["run_s"],
         "authentication_overhead": round(day["run_s"] / day_plain["run_s"] - 1.0, 4),
+        # CPU seconds of every process over the whole run (start-up included), to see where a cost lands
+        "day_cpu_s": cpu_by_role(day["cpu_s"]), "day_without_authentication_cpu_s": cpu_by_role(day_plain["cpu_s"]),
         **mac_cost_us(),
         "iteration_ros_ms": round(per_iter_ros_ms, 3), "iteration_in_process_ms": round(per_iter_local_ms, 3),
         "dds_round_trip_ms": round(per_iter_ros_ms - per_iter_local_ms, 3),

@@ -169,6 +169,7 @@ def test_fault_campaign_meets_every_goal(campaign):
     assert by["drop_10pct"]["resent_rounds"] > 30 and by["drop_10pct"]["deadlines_missed"] == 0
     assert by["drop_10pct"]["fallback_bess_periods"] == 0 and by["drop_10pct"]["overvoltage_minutes"] == 0
     assert by["unsigned_packet"]["rejected"] >= 60 and by["replayed_packet"]["rejected"] >= 60  # 2 a period
+    assert by["duplicate_reorder"]["duplicate_or_late_setpoints"] > 0  # seen and counted, never applied twice
 
 
 def test_fault_cli_prints_one_json_object(tmp_path):

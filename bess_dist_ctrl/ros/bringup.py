@@ -70,6 +70,15 @@ def renice(pid: int, nice: int) -> None:
             continue
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """User plus system CPU seconds process ``pid`` has used so far (Linux ``/proc``); None elsewhere."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
+
+
 def node_command(module: str, name: str, namespace: str, params: dict[str, object], params_file: str) -> list[str]:
     """The command line of one node process."""
     cmd = [sys.executable, "-m", module, "--ros-args", "-r", f"__node:={name}"]
@@ -134,6 +143,7 @@ class Bringup:
             self.keystore = tempfile.mkdtemp(prefix="bess_keys_")
             self.auth_params = {"keystore": self.keystore, "run_id": create_keys(self.keystore, self.cfg)}
         self.running = False  # every node is active and the case is under way
+        self.cpu_s: dict[str, float | None] = {}  # CPU seconds per child process at the end of the case
         self.reported_exits: set[str] = set()
         self.summaries: dict[int, PeriodSummary] = {}
         self.summary_log: list[tuple[float, PeriodSummary]] = []  # (steady s, summary) in arrival order
@@ -287,6 +297,7 @@ class Bringup:
             self._lower_priority_of_non_round_processes()
             self._spin_until(node, self._case_done, self.args.timeout, "the last period summary")
             t_done = time.monotonic()
+            self.cpu_s = {name: cpu_seconds(proc.pid) for name, proc in self.procs if proc.poll() is None}
             end = time.monotonic() + timing.DRAIN_S  # the recorder matches late publishers, drains the last messages
             while time.monotonic() < end:
                 rclpy.spin_once(node, timeout_sec=0.05)
@@ -300,7 +311,8 @@ class Bringup:
                 "authentication": self.args.authentication,
                 "periods": len(self.summaries), "iterations_total": int(sum(iterations)),
                 "iterations_max": int(max(iterations, default=0)),
-                "startup_s": round(t_active - t0, 3), "run_s": round(t_done - t_active, 3), "exit_codes": codes}
+                "startup_s": round(t_active - t0, 3), "run_s": round(t_done - t_active, 3),
+                "cpu_s": {n: round(c, 2) for n, c in self.cpu_s.items() if c is not None}, "exit_codes": codes}
 
     def _case_done(self) -> bool:
         return self.launch.done(self) if self.launch.done else len(self.summaries) >= self.n_periods

@@ -90,6 +90,7 @@ class Outcome:
     rejected: int = 0
     deadlines_missed: int = 0
     resent_rounds: int = 0  # rounds whose opening the plant had to repeat (a message of it was lost or late)
+    ignored: int = 0  # setpoints the plant ignored as identical duplicates or late (counted, not rejections)
 
 
 class SimulatedFeeder:
@@ -256,6 +257,7 @@ class SimulatedFeeder:
             self._tick()  # the zones' watchdogs fire
             self.rejected_extra += self.plant_round.rejected
             self.outcome.resent_rounds += self.plant_round.resent_rounds
+            self.outcome.ignored += self.plant_round.duplicates + self.plant_round.late
             self.offset += self.plant_round.period + 1
             self.plant_round = self._new_plant_round()  # restarted: numbers periods from 0 again
 
@@ -281,7 +283,9 @@ def run(cfg: SystemConfig, name: str, schedule: Schedule, periods: int, seed: in
                 sim.outcome.setpoints_beyond_ratings += 1
     sim.outcome.rejected = sim.rejected_extra + (sim.plant_round.rejected if sim.plant_round else 0) + sum(
         z.rejected for z in sim.zones.values() if z is not None)
-    sim.outcome.resent_rounds += sim.plant_round.resent_rounds if sim.plant_round else 0
+    if sim.plant_round is not None:
+        sim.outcome.resent_rounds += sim.plant_round.resent_rounds
+        sim.outcome.ignored += sim.plant_round.duplicates + sim.plant_round.late
     return sim.outcome
 
 
@@ -362,7 +366,7 @@ def campaign(cfg: SystemConfig, names: list[str], periods: int, seed: int) -> li
                      "fallback_overvoltage_minutes": fallback[0],
                      "rejoin_periods": rejoin_periods(cfg, table[name], out),
                      "rejected": out.rejected, "deadlines_missed": out.deadlines_missed,
-                     "resent_rounds": out.resent_rounds,
+                     "resent_rounds": out.resent_rounds, "duplicate_or_late_setpoints": out.ignored,
                      "fallback_bess_periods": int(sum(m != OPTIMISED for modes in out.modes for m in modes))})
     return rows
 
