@@ -23,7 +23,7 @@ import pytest
 
 from bess_dist_ctrl.control.central_qp import ELASTIC_CURVATURE, ELASTIC_PENALTY, CentralizedSolver
 from bess_dist_ctrl.control.inprocess import ModeRunner
-from bess_dist_ctrl.control.problem import period_problem
+from bess_dist_ctrl.control.problem import period_problem, regulation_cost
 from grid_sim_node.config import SystemConfig, stressed_variant
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.scenario import period_injections, static_injections
@@ -283,3 +283,20 @@ def test_elastic_solution_is_a_kkt_point_of_the_elastic_nodal_formulation(cfg, f
     report = nq.kkt(qp, z)
     assert report.primal < PRIMAL_TOL_PU, report
     assert report.stationarity < STATIONARITY_TOL * report.gradient_scale, report
+
+
+def test_regulation_cost_is_the_soc_term_of_the_nodal_objective(cfg, feeder, points):
+    """EF of eq. (23), as the plant reports it, is K w^T R_bb w with w = E_ref - E + dT P: twice the SoC term of
+    the nodal objective (R_bb walked from the bus table, E_ref the SoC median of eq. 4)."""
+    from grid_sim_node.plant import Plant
+
+    point = points["soc_floor"]  # far from the SoC reference, so the term is large
+    sol = _central(point, feeder)
+    plant = Plant(cfg, feeder, "lindistflow", point.energy_puh / cfg.bess.energy_capacity_puh)
+    w = _reference_energy(cfg) - point.energy_puh + cfg.control.period_h * sol.p_pu
+    r_bb = nq.shared_path_resistance(cfg, cfg.bess.nodes)
+    expected = cfg.soc_weight_k * w @ r_bb @ w
+    assert expected > 0
+    assert abs(plant.regulation_cost_pu(sol.p_pu) - expected) < 1e-12 * expected
+    problem = period_problem(cfg, point.p_base, point.q_base, point.energy_puh)
+    assert abs(regulation_cost(problem, r_bb, sol.p_pu) - expected) < 1e-12 * expected

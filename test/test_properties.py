@@ -27,7 +27,7 @@ from grid_sim_node.config import load_system
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.numbering import reduced_index
 from grid_sim_node.plant import Plant
-from grid_sim_node.powerflow import distflow
+from grid_sim_node.powerflow import distflow, lindistflow
 from grid_sim_node.scenario import injections
 
 settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True,
@@ -87,6 +87,25 @@ def test_plant_never_exceeds_a_rating(soc, p_cmd, q_cmd, pv, load):
     assert np.all(np.hypot(fallback.p_pu, fallback.q_pu) <= spec.s_max_pu + RATING_TOL)
 
 
+@settings(max_examples=_examples(100))
+@given(soc=socs, voltage=st.lists(st.floats(0.8, 1.2), min_size=K, max_size=K))
+def test_fallback_follows_the_volt_var_curve_of_the_config(soc, voltage):
+    """Flat at Q1 below V1, zero between V2 and V3, flat at Q4 above V4 (fractions of the S rating), P = 0."""
+    curve = CFG.fallback_volt_var
+    v = np.asarray(voltage)
+    plant = Plant(CFG, FEEDER, "lindistflow", np.asarray(soc))
+    full = np.full(CFG.buses.n_nodes, CFG.source_voltage_pu)
+    full[reduced_index(CFG.bess.nodes) + 1] = v
+    out = plant.fallback(full)
+    assert np.all(out.p_pu == 0.0)
+    s = CFG.bess.s_max_pu
+    for mask, q in ((v <= curve.v_pu[0], curve.q_fraction[0] * s), (v >= curve.v_pu[3], curve.q_fraction[3] * s),
+                    ((v >= curve.v_pu[1]) & (v <= curve.v_pu[2]), 0.0 * s)):
+        np.testing.assert_allclose(out.q_pu[mask], np.broadcast_to(q, v.shape)[mask], rtol=0, atol=1e-15)
+    inside = (v > curve.v_pu[0]) & (v < curve.v_pu[3])  # strictly between the flat parts: strictly inside them
+    assert np.all(np.abs(out.q_pu[inside]) <= max(abs(curve.q_fraction[0]), abs(curve.q_fraction[3])) * s[inside])
+
+
 @settings(max_examples=_examples(150))
 @given(pv=pv_fractions, load=load_fractions, p_frac=within, q_frac=within)
 def test_distflow_converges_and_its_power_balance_closes(pv, load, p_frac, q_frac):
@@ -110,6 +129,11 @@ def test_distflow_converges_and_its_power_balance_closes(pv, load, p_frac, q_fra
     assert abs(out_p[0] + p.sum() - r @ current_sq) < BALANCE_TOL_PU
     assert abs(out_q[0] + q.sum() - x @ current_sq) < BALANCE_TOL_PU
     assert abs(res.loss_physical_pu - r @ current_sq) < BALANCE_TOL_PU
+    # LinDistFlow's losses on its own (lossless) flows, sending-end voltages from the bus table's parents
+    lin = lindistflow(FEEDER, p, q, CFG.source_voltage_pu)
+    lin_sq = lin.p_branch_pu**2 + lin.q_branch_pu**2
+    assert abs(lin.loss_physical_pu - r @ (lin_sq / lin.voltage_pu[parent] ** 2)) < BALANCE_TOL_PU * 1e-3
+    assert abs(lin.loss_eq13_pu - (r @ lin.p_branch_pu**2 + x @ lin.q_branch_pu**2)) < BALANCE_TOL_PU * 1e-3
 
 
 @settings(max_examples=_examples(40))
