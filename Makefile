@@ -8,7 +8,7 @@ export PYTHONPATH := $(CURDIR)
 # never let ROS traffic leave this machine
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench clean mutation
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,22 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_core.py
+
+# Mutation testing (issue 11), not part of `make test`: mutmut over the modules and tests named in pyproject.toml
+# ([tool.mutmut]), in a copy of the checkout so that the mutants never touch the working tree. Prints the score.
+MUTATION_DIR ?= /tmp/bess-dist-ctrl-mutation
+mutation: $(STAMP)
+	$(BIN)/python -m pip install -q $$($(BIN)/python -c "import tomllib; \
+	    print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['mutation']))")
+	rm -rf $(MUTATION_DIR) && mkdir -p $(MUTATION_DIR)
+	tar --exclude=./.venv --exclude=./bags --exclude=./out --exclude=./.git --exclude=./mutants \
+	    --exclude=./.hypothesis -cf - . | tar -xf - -C $(MUTATION_DIR)
+	cd $(MUTATION_DIR) && env -u PYTHONPATH HYPOTHESIS_PROFILE=mutation HYPOTHESIS_EXAMPLES_SCALE=0.34 \
+	    $(CURDIR)/$(BIN)/mutmut run > mutmut.log 2>&1 || (tail -c 2000 mutmut.log; exit 1)
+	cd $(MUTATION_DIR) && $(CURDIR)/$(BIN)/mutmut results --all true 2>/dev/null | awk -F': ' \
+	    '{n[$$2]++; t++} END {for (s in n) printf "%-12s %d\n", s, n[s]; \
+	     printf "score: %d killed of %d mutants (%.1f %%); surviving ones: cd $(MUTATION_DIR) && mutmut results\n", \
+	     n["killed"], t, 100 * n["killed"] / t}'
 
 clean:
 	rm -rf $(VENV) out
