@@ -16,6 +16,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,6 +33,9 @@ from grid_sim_node.plant import Plant, PlantMeasurement
 from grid_sim_node.rounds import PeriodClosed, PlantRound, PlantRoundSettings, Rejected, Send
 from grid_sim_node.scenario import case_injections
 from grid_sim_node.zones import build_zone_models
+
+if TYPE_CHECKING:
+    from bess_dist_ctrl.control.batched import BatchedRunner
 
 
 def step_rule(cfg: SystemConfig, mode: str) -> StepRule:
@@ -167,10 +171,30 @@ class ModeRunner:
                              _history(self.cfg.bess.nodes, closed.iterations, setpoints, voltages) if record else [])
 
 
-def run_static(cfg: SystemConfig, mode: str, plant_model: str = "lindistflow", record: bool = True) -> PeriodOutcome:
-    """The static case (paper sec. 5.1) from a cold start."""
-    runner = ModeRunner(cfg, Feeder(cfg.buses), mode, plant_model, cfg.static.soc_initial,
-                        lambda t: case_injections(cfg, STATIC, t), n_periods=1)
+AGENTS = "agents"  # every zone its own round machine and ZoneAgent, as the ROS nodes run them (the reference)
+BATCHED = "batched"  # the zone modes' agents stepped together over flat arrays (control.batched)
+KERNELS = (AGENTS, BATCHED)
+
+
+def mode_runner(cfg: SystemConfig, feeder: Feeder, mode: str, plant_model: str, soc_initial: float,
+                injections: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
+                n_periods: int | None = None, kernel: str = AGENTS) -> ModeRunner | BatchedRunner:
+    """The runner of one mode: :class:`ModeRunner`, or with ``kernel="batched"`` for a zone mode the
+    :class:`~bess_dist_ctrl.control.batched.BatchedRunner` (same interface, same iterates to rounding)."""
+    if kernel not in KERNELS:
+        raise ConfigError("study", "kernel", f"expected one of {KERNELS}, got {kernel!r}")
+    if kernel == BATCHED and mode in ZONE_MODES:
+        from bess_dist_ctrl.control.batched import BatchedRunner  # it builds on this module: imported here
+
+        return BatchedRunner(cfg, feeder, mode, plant_model, soc_initial, injections, n_periods)
+    return ModeRunner(cfg, feeder, mode, plant_model, soc_initial, injections, n_periods)
+
+
+def run_static(cfg: SystemConfig, mode: str, plant_model: str = "lindistflow", record: bool = True,
+               kernel: str = AGENTS) -> PeriodOutcome:
+    """The static case (paper sec. 5.1) from a cold start (``kernel``: see :func:`mode_runner`)."""
+    runner = mode_runner(cfg, Feeder(cfg.buses), mode, plant_model, cfg.static.soc_initial,
+                         lambda t: case_injections(cfg, STATIC, t), n_periods=1, kernel=kernel)
     return runner.run_period(record=record)
 
 
@@ -195,15 +219,15 @@ class DayRun:
 
 
 def run_day(cfg: SystemConfig, mode: str, plant_model: str = "lindistflow", progress: bool = False,
-            periods: int | None = None) -> DayRun:
+            periods: int | None = None, kernel: str = AGENTS) -> DayRun:
     """The 24-hour case (paper sec. 5.2), ``control.period_s`` per period, warm-started from period to period.
 
-    ``periods``: only the first ones (default: the whole day).
+    ``periods``: only the first ones (default: the whole day); ``kernel``: see :func:`mode_runner`.
     """
     feeder = Feeder(cfg.buses)
     periods = cfg.periods_per_day if periods is None else periods
-    runner = ModeRunner(cfg, feeder, mode, plant_model, cfg.day_soc_initial, lambda t: case_injections(cfg, DAY, t),
-                        n_periods=periods)
+    runner = mode_runner(cfg, feeder, mode, plant_model, cfg.day_soc_initial, lambda t: case_injections(cfg, DAY, t),
+                         n_periods=periods, kernel=kernel)
     k = len(cfg.bess.nodes)
     out = {name: np.zeros((periods, k)) for name in ("p", "q")}
     soc = np.zeros((periods + 1, k))

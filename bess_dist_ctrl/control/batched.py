@@ -1,0 +1,473 @@
+"""Every zone agent of a feeder stepped in one vectorised operation over flat arrays (issue 12, item 3).
+
+:class:`BatchedZones` holds the multipliers of all zones at once and applies, to all of them together,
+exactly the maths of :class:`~bess_dist_ctrl.control.dual_ascent.ZoneAgent` (the Lagrangian minimiser,
+the setpoint clip, the dual step with its per-node and zone-block steps, the dual box, Nesterov momentum
+with adaptive restart per zone, the divergence back-off per zone). The per-agent code stays the reference
+and what the ROS nodes run; a test checks the iterates equal to it to 1e-12.
+
+Flat layout: the zones' nodes are concatenated in zone order (``N`` entries, zone ``z`` at
+``offsets[z]:offsets[z + 1]``); the multipliers are six blocks of ``N`` (theta upper, theta lower, nu
+upper, nu lower, rho upper, rho lower) and two of ``Z`` (kappa upper, lower), so zone ``z``'s
+per-agent buffer is the concatenation of its slice of every block. Because the zones partition the
+nodes, the neighbours' boundary multipliers a zone receives are simply the flat entries of the
+remote nodes, and the minimiser of all zones is one product with the feeder's tree Laplacian in
+flat numbering. Small feeders use dense operators (a 36-node matrix-vector product costs less than
+the call overhead of a sparse one); above ``dense_below`` nodes they are sparse, so the cost per
+iteration stays linear in the feeder size.
+
+:class:`BatchedRunner` drives the zones and the plant of one zone mode (``distributed`` or
+``paper_exact``) period by period as the round machines do in a loss-free run, with the interface of
+:class:`~bess_dist_ctrl.control.inprocess.ModeRunner` (``plant``, ``run_period``). On the
+LinDistFlow plant the voltages of an iteration are the period's base voltages plus the response to
+the applied BESS setpoints (``R p + X q`` at every node, linear time); the period's closing
+measurement is the plant's own :meth:`~grid_sim_node.plant.Plant.measure`. On the DistFlow plant,
+and when recording iterations, every iteration is the plant's own measurement.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+import scipy.sparse as sp
+
+from bess_dist_ctrl.control.dual_ascent import ACCELERATED, PAPER_EXACT, StepRule, ZoneLimits
+from bess_dist_ctrl.control.rounds import PLAUSIBLE_VOLTAGE_PU, DualBounds
+from bess_msgs_py.errors import ConfigError, ProtocolError
+from grid_sim_node.battery import active_power_bounds, limit_setpoints, power_bounds
+from grid_sim_node.choices import ZONE_MODES
+from grid_sim_node.config import SystemConfig
+from grid_sim_node.feeder import Feeder
+from grid_sim_node.plant import Plant, PlantMeasurement
+from grid_sim_node.powerflow import lindistflow
+from grid_sim_node.zones import ZoneModel, build_zone_models
+
+if TYPE_CHECKING:
+    from bess_dist_ctrl.control.inprocess import PeriodOutcome
+
+DENSE_BELOW = 200  # flat operators of fewer nodes than this are dense (faster than sparse calls at that size)
+
+
+_NESTEROV_T = np.ones(1)  # the momentum's t after j steps since a restart: t_0 = 1, t_j+1 = (1 + sqrt(1 + 4 t_j^2)) / 2
+_NESTEROV_COEF = np.zeros(1)  # (t_j-1 - 1) / t_j, the extrapolation weight of step j (ZoneAgent.update)
+
+
+def _extend_nesterov(j: int) -> None:
+    """Extend the tables to step ``j`` and beyond, with ZoneAgent.update's expressions (so bit for bit its t)."""
+    global _NESTEROV_T, _NESTEROV_COEF
+    t = [float(x) for x in _NESTEROV_T]
+    coef = [float(x) for x in _NESTEROV_COEF]
+    while len(t) <= 2 * j + 64:
+        t_next = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * t[-1] ** 2))
+        coef.append((t[-1] - 1.0) / t_next)
+        t.append(float(t_next))
+    _NESTEROV_T, _NESTEROV_COEF = np.array(t), np.array(coef)
+
+
+_extend_nesterov(512)
+
+
+def _rect(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape: tuple[int, int],
+          dense: bool) -> np.ndarray | sp.csr_matrix:
+    """An operator from triplets (duplicates summed), dense or CSR."""
+    mat = sp.csr_matrix((vals, (rows, cols)), shape=shape)
+    return mat.toarray() if dense else mat
+
+
+def _operator(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, n: int, dense: bool) -> np.ndarray | sp.csr_matrix:
+    """An ``n`` x ``n`` operator from triplets (duplicates summed), dense or CSR."""
+    return _rect(rows, cols, vals, (n, n), dense)
+
+
+class BatchedZones:
+    """The numerical state of every zone agent of a feeder at once (see the module docstring)."""
+
+    def __init__(self, models: Sequence[ZoneModel], rule: StepRule, limits: Sequence[ZoneLimits],
+                 bounds: DualBounds | None = None, dense_below: int = DENSE_BELOW) -> None:
+        if len(models) != len(limits) or not models:
+            raise ConfigError("batched", "zones", "one ZoneLimits per zone model, at least one zone")
+        self.rule = rule
+        self._watch = math.isfinite(rule.divergence_residual_pu)
+        z_count = len(models)
+        sizes = np.array([len(mo.nodes) for mo in models], dtype=np.int64)
+        self.offsets = np.r_[0, np.cumsum(sizes)].astype(np.int64)
+        self._starts = self.offsets[:-1]
+        n = int(self.offsets[-1])
+        self.n, self.z = n, z_count
+        self.nodes = np.concatenate([mo.nodes for mo in models]).astype(np.int64)  # reduced index of each entry
+        if len(np.unique(self.nodes)) != n:
+            raise ConfigError("batched", "zones", "zones overlap: a node belongs to two zones")
+        flat_of = {int(v): i for i, v in enumerate(self.nodes)}
+        self.zone_of = np.repeat(np.arange(z_count), sizes)  # zone of each flat node
+        self.bess = self._starts + np.array([mo.bess_local for mo in models], dtype=np.int64)
+        is_bess = np.zeros(n, dtype=bool)
+        is_bess[self.bess] = True
+        self.free = np.flatnonzero(~is_bess)
+        self._free_floor = np.where(is_bess, -np.inf, 0.0)  # added to |P|, |Q|: only free nodes count
+        # scalars every zone shares (one period problem per feeder)
+        lim0 = limits[0]
+        shared = (lim0.k_weight, lim0.period_h, lim0.v_lower, lim0.v_upper)
+        if any((lim.k_weight, lim.period_h, lim.v_lower, lim.v_upper) != shared for lim in limits):
+            raise ConfigError("batched", "limits", "zones disagree on K, the period or the voltage band")
+        self.k_weight, self.period_h, self.v_lower, self.v_upper = shared
+        self.energy_ref = np.array([lim.energy_ref_puh for lim in limits])
+        self.energy_min = np.array([lim.energy_min_puh for lim in limits])
+        self.energy_max = np.array([lim.energy_max_puh for lim in limits])
+        self.p_max = np.array([lim.p_max for lim in limits])
+        self.q_max = np.array([lim.q_max for lim in limits])
+        self._pq_max = np.vstack([self.p_max, self.q_max])
+        self._neg_pq_max = -self._pq_max
+        self._pq_hi = np.zeros((2, n))  # the P and Q upper bounds at every node: the BESS's ratings, else 0
+        self._pq_hi[:, self.bess] = self._pq_max
+        self.c = 1.0 + self.k_weight * self.period_h**2
+        dense = n < dense_below
+        # the Laplacian rows of every zone, columns in flat numbering (own nodes, then remote nodes), R^-1 and
+        # X^-1 as one block-diagonal operator on (nu - dT kappa, rho) stacked
+        rows, cols, vals_r, vals_x = [], [], [], []
+        for mo, off in zip(models, self._starts, strict=True):
+            col_flat = np.r_[off + np.arange(len(mo.nodes)), [flat_of[int(v)] for v in mo.remote_nodes]]
+            rr, cc = np.nonzero((mo.lap_r != 0) | (mo.lap_x != 0))
+            rows.append(off + rr)
+            cols.append(col_flat[cc].astype(np.int64))
+            vals_r.append(mo.lap_r[rr, cc])
+            vals_x.append(mo.lap_x[rr, cc])
+        rows_a, cols_a = np.concatenate(rows), np.concatenate(cols)
+        lap_r = sp.csr_matrix((np.concatenate(vals_r), (rows_a, cols_a)), shape=(n, n))
+        lap_x = sp.csr_matrix((np.concatenate(vals_x), (rows_a, cols_a)), shape=(n, n))
+        # the minimiser is linear in the multipliers: (P, Q) = -(base + M y), with
+        #   P = (theta + R^-1 (nu - dT kappa e_BESS)) / c,  Q = theta + X^-1 rho  (ZoneAgent.compute_setpoint)
+        eye = sp.identity(n, format="csr")
+        at_bess = lap_r @ sp.csr_matrix((np.ones(z_count), (self.bess, np.arange(z_count))), shape=(n, z_count))
+        h = self.period_h
+        none_n, none_z = sp.csr_matrix((n, n)), sp.csr_matrix((n, z_count))
+        m_p = sp.hstack([eye, -eye, lap_r, -lap_r, none_n, none_n, -h * at_bess, h * at_bess]) / self.c
+        m_q = sp.hstack([eye, -eye, none_n, none_n, lap_x, -lap_x, none_z, none_z])
+        m_all = sp.vstack([m_p, m_q]).tocsr()
+        self._minimiser = m_all.toarray() if dense else m_all
+        self._build_steps(models, dense)
+        # the dual box (rounds.DualBounds, as ZoneRound sets it on its agent; none by default, as ZoneAgent)
+        bounds = bounds or DualBounds()
+        self.lower_bound = np.zeros(6 * n + 2 * z_count)
+        self.lower_bound[2 * n + self.free] = -bounds.nu
+        self.lower_bound[4 * n + self.free] = -bounds.rho
+        self.upper_bound = np.r_[np.full(2 * n, bounds.theta), np.full(2 * n, bounds.nu), np.full(2 * n, bounds.rho),
+                                 np.full(2 * z_count, bounds.kappa)]
+        # each multiplier's zone (for the per-zone momentum coefficient), and the per-zone sum of a product
+        self._zone_of_y = np.r_[np.tile(self.zone_of, 6), np.arange(z_count), np.arange(z_count)]
+        size_y = 6 * n + 2 * z_count
+        self._zone_sum = _rect(self._zone_of_y, np.arange(size_y), np.ones(size_y), (z_count, size_y), dense)
+        self._lower_rows = np.r_[3 * n + self.bess, 5 * n + self.bess]  # the BESS's P and Q lower-bound multipliers
+        self.y = np.zeros(size_y)
+        self._grad = np.zeros(size_y)
+        self._step = np.zeros(size_y)
+        self._pq = np.zeros((2, n))
+        self._pq_b: np.ndarray | None = None
+        self.reset()
+        self.backoffs = np.zeros(z_count, dtype=np.int64)
+        self.begin_period(np.zeros(int(self.nodes.max()) + 1), np.zeros(int(self.nodes.max()) + 1),
+                          0.5 * (self.energy_min + self.energy_max))
+
+    # --- set-up ------------------------------------------------------------------------------------
+    def _build_steps(self, models: Sequence[ZoneModel], dense: bool) -> None:
+        """The step sizes of ``ZoneAgent._build_steps``, for every zone (they depend on no period data but
+        ``K`` and the period, which every period shares)."""
+        n, h, c, r = self.n, self.period_h, self.c, self.rule
+        self._block = None
+        if r.mode == PAPER_EXACT:
+            self.diag_steps = np.r_[np.full(2 * n, r.paper_theta), np.full(2 * n, r.paper_eta),
+                                    np.full(2 * n, r.paper_mu), np.full(2 * self.z, r.paper_kappa)]
+            return
+        s = r.scale
+        theta, nu, rho, kappa = [], [], [], []
+        b_rows, b_cols, b_nu, b_rho = [], [], [], []
+        for mo, off in zip(models, self._starts, strict=True):
+            nz = len(mo.nodes)
+            own_r, own_x = mo.lap_r[:, :nz], mo.lap_x[:, :nz]
+            theta.append(s / (mo.path_r / c + mo.path_x))
+            nu.append(s * c / np.diag(own_r))
+            rho.append(s / np.diag(own_x))
+            kappa.append(s * c / (h**2 * own_r[mo.bess_local, mo.bess_local]))
+            free = np.flatnonzero(np.arange(nz) != mo.bess_local)
+            if len(free):
+                inv_r = s * c * np.linalg.inv(own_r[np.ix_(free, free)])
+                inv_x = s * np.linalg.inv(own_x[np.ix_(free, free)])
+                ii, jj = np.meshgrid(off + free, off + free, indexing="ij")
+                b_rows.append(ii.ravel())
+                b_cols.append(jj.ravel())
+                b_nu.append(inv_r.ravel())
+                b_rho.append(inv_x.ravel())
+        th, nu_a, rho_a, ka = np.concatenate(theta), np.concatenate(nu), np.concatenate(rho), np.array(kappa)
+        self.diag_steps = np.r_[th, th, nu_a, nu_a, rho_a, rho_a, ka, ka]
+        if b_rows:
+            # zone blocks on the free nodes' nu upper and rho upper multipliers, stacked: positions in ``_block_rows``
+            pos = np.full(n, -1, dtype=np.int64)
+            pos[self.free] = np.arange(len(self.free))
+            nf = len(self.free)
+            rows, cols = pos[np.concatenate(b_rows)], pos[np.concatenate(b_cols)]
+            self._block = _operator(np.r_[rows, nf + rows], np.r_[cols, nf + cols],
+                                    np.r_[np.concatenate(b_nu), np.concatenate(b_rho)], 2 * nf, dense)
+            self._block_rows = np.r_[2 * n + self.free, 4 * n + self.free]
+            self._block_zone = np.r_[self.zone_of[self.free], self.zone_of[self.free]]
+
+    def reset(self) -> None:
+        """Cold start: all multipliers to zero, no momentum."""
+        self.y = np.zeros_like(self.y)
+        self._y_prev = self.y.copy()
+        self._since = np.zeros(self.z, dtype=np.int64)  # steps since the momentum's restart: t = _NESTEROV_T[since]
+        self._since_bound = 0
+        self._v_prev: np.ndarray | None = None
+
+    # --- period ------------------------------------------------------------------------------------
+    def begin_period(self, p_base: np.ndarray, q_base: np.ndarray, energy_puh: np.ndarray) -> None:
+        """Start a period: ``p_base``, ``q_base`` at every non-root node (reduced vectors), BESS energies per
+        zone. Multipliers (and, with ``momentum_across_periods``, the momentum) are kept."""
+        h, n = self.period_h, self.n
+        self._step_factor = np.ones(self.z)
+        self._backed_off = False
+        if not self.rule.momentum_across_periods:
+            self._since = np.zeros(self.z, dtype=np.int64)
+            self._since_bound = 0
+            self._y_prev = self.y.copy()
+        self._v_prev = None
+        self.energy = np.asarray(energy_puh, dtype=float).copy()
+        base = np.empty((2, n))  # the constant part of the minimiser: p_base + K dT e (e at the BESS), q_base
+        base[0] = np.asarray(p_base, dtype=float)[self.nodes]
+        base[1] = np.asarray(q_base, dtype=float)[self.nodes]
+        base[0, self.bess] += self.k_weight * h * (self.energy_ref - self.energy)
+        base[0] /= self.c
+        self._neg_base = -base
+        self.p_lower, self.p_upper = power_bounds(self.p_max, self.energy, self.energy_min, self.energy_max, h)
+        self._sp_lower = np.vstack([self.p_lower, -self.q_max])  # ZoneAgent.limit: the P range, |Q| <= Q_max
+        self._sp_upper = np.vstack([self.p_upper, self.q_max])
+        self._grad[3 * n:4 * n] = 0.0
+        self._grad[5 * n:6 * n] = 0.0
+
+    def effective(self) -> np.ndarray:
+        """(3, N): ``theta``, ``nu - dT kappa`` and ``rho`` at every flat node (the last two: what the neighbour
+        packets carry)."""
+        n, z, y = self.n, self.z, self.y
+        pairs = y[:6 * n].reshape(3, 2, n)
+        out = pairs[:, 0] - pairs[:, 1]
+        out[1, self.bess] -= self.period_h * (y[6 * n:6 * n + z] - y[6 * n + z:])
+        return out
+
+    def compute_setpoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every zone's Lagrangian minimiser (kept for the update) and its BESS setpoint within the limits."""
+        pq = np.subtract(self._neg_base, (self._minimiser @ self.y).reshape(2, self.n), out=self._pq)
+        pq_b = pq[:, self.bess]
+        self._pq_b = pq_b
+        if not math.isfinite(pq_b.sum()):  # ZoneAgent.limit: a non-finite command becomes 0 (P: within its range)
+            pq_b = np.where(np.isfinite(pq_b), pq_b, 0.0)
+        sp_ = np.minimum(np.maximum(pq_b, self._sp_lower), self._sp_upper)
+        return sp_[0], sp_[1]
+
+    def update(self, v_nodes_pu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Dual step of every zone with the measured voltages at the flat nodes; returns per zone
+        (max |dV|, primal residual)."""
+        pq, pq_b = self._pq, self._pq_b
+        if pq_b is None:
+            raise ProtocolError("BatchedZones.update before compute_setpoints")
+        n, z, h = self.n, self.z, self.period_h
+        v = np.asarray(v_nodes_pu, dtype=float)
+        g = self._grad
+        np.subtract(v, self.v_upper, out=g[:n])
+        np.subtract(self.v_lower, v, out=g[n:2 * n])
+        np.subtract(pq, self._pq_hi, out=g[2 * n:6 * n].reshape(2, 2, n)[:, 0])
+        g[self._lower_rows] = (self._neg_pq_max - pq_b).ravel()
+        energy_next = self.energy - h * pq_b[0]
+        np.subtract(energy_next, self.energy_max, out=g[6 * n:6 * n + z])
+        np.subtract(self.energy_min, energy_next, out=g[6 * n + z:])
+        step = np.multiply(self.diag_steps, g, out=self._step)
+        factor = self._step_factor
+        if self._backed_off:
+            step *= factor[self._zone_of_y]
+        if self._block is not None:
+            block = self._block @ g[self._block_rows]
+            if self._backed_off:
+                block = factor[self._block_zone] * block
+            step[self._block_rows] = block
+        y = self.y
+        y_new = np.add(y, step)
+        np.maximum(y_new, self.lower_bound, out=y_new)
+        np.minimum(y_new, self.upper_bound, out=y_new)
+        if self.rule.mode == ACCELERATED:
+            ahead = y_new - self._y_prev
+            dot = self._zone_sum @ ((y_new - y) * ahead)
+            since = self._since
+            since[dot < 0.0] = 0  # adaptive restart (O'Donoghue-Candes), per zone: t back to 1
+            since += 1
+            self._since_bound += 1  # no zone's count is above this
+            if self._since_bound >= len(_NESTEROV_COEF):
+                self._since_bound = int(since.max())
+                if self._since_bound >= len(_NESTEROV_COEF):
+                    _extend_nesterov(self._since_bound)
+            ahead *= _NESTEROV_COEF[since][self._zone_of_y]
+            y_next = np.add(y_new, ahead, out=ahead)
+            np.maximum(y_next, self.lower_bound, out=y_next)
+            np.minimum(y_next, self.upper_bound, out=y_next)
+        else:
+            y_next = y_new
+        self._y_prev = y_new
+        self.y = y_next
+        if self._v_prev is None:
+            dv = np.full(z, np.inf)
+        else:
+            dv = np.maximum.reduceat(np.abs(v - self._v_prev), self._starts)
+        self._v_prev = v
+        abs_pq = np.abs(pq)
+        node = np.maximum(np.maximum(g[:n], g[n:2 * n]), np.maximum(abs_pq[0], abs_pq[1]) + self._free_floor)
+        units = np.abs(pq_b) - self._pq_max
+        energy = g[6 * n:].reshape(2, z) / h
+        residual = np.maximum(np.maximum(np.maximum.reduceat(node, self._starts), np.maximum(units[0], units[1])),
+                              np.maximum(np.maximum(energy[0], energy[1]), 0.0))
+        if self._watch and np.maximum.reduce(residual) > self.rule.divergence_residual_pu:
+            self._back_off(residual)
+        return dv, residual
+
+    def _back_off(self, residual: np.ndarray) -> None:
+        """``ZoneAgent.update``: a zone knocked far outside the problem halves its steps and drops its momentum
+        for the rest of the period."""
+        knocked = (residual > self.rule.divergence_residual_pu) & (self._step_factor == 1.0)
+        if not knocked.any():
+            return
+        self._step_factor[knocked] = 0.5
+        self._backed_off = True
+        self._since[knocked] = 0  # t = 1: no momentum in the next step (whatever the previous iterate was)
+        self.backoffs[knocked] += 1
+
+    # --- views for tests and reports -----------------------------------------------------------------
+    def zone_multipliers(self, zone: int) -> np.ndarray:
+        """Zone ``zone``'s multipliers in the per-agent layout (``ZoneAgent.y.data``)."""
+        n, z = self.n, self.z
+        a, b = self.offsets[zone], self.offsets[zone + 1]
+        blocks = [self.y[k * n + a:k * n + b] for k in range(6)]
+        return np.r_[np.concatenate(blocks), self.y[6 * n + zone], self.y[6 * n + z + zone]]
+
+    def minimiser(self) -> np.ndarray:
+        """(2, N): the last Lagrangian minimiser (P, Q) at every flat node."""
+        return self._pq.copy()
+
+
+class _LinearResponse:
+    """Voltages of the LinDistFlow plant at given nodes for BESS setpoints: base voltages plus ``R p + X q``.
+
+    Dense rows of ``[R X]`` at the BESS columns when they are small (``len(nodes) k < dense_entries``), else
+    two sparse triangular solves over the tree (linear in the feeder size).
+    """
+
+    def __init__(self, plant: Plant, nodes: np.ndarray, dense_entries: int = 40_000) -> None:
+        self.plant = plant
+        feeder = plant.feeder
+        self.index = plant.bess_index
+        self.nodes = np.asarray(nodes, dtype=np.int64)  # reduced indices of the voltages wanted
+        self.dense = len(self.nodes) * len(self.index) < dense_entries
+        if self.dense:
+            self.sensitivity = np.hstack([feeder.r_columns(self.index), feeder.x_columns(self.index)])[self.nodes]
+        self.base = np.ones(len(self.nodes))
+
+    def begin_period(self) -> None:
+        """The voltages without BESS of the plant's current operating point, and its inverters' P range."""
+        plant = self.plant
+        cfg = plant.cfg
+        full = lindistflow(plant.feeder, plant.p_base, plant.q_base, cfg.source_voltage_pu).voltage_pu
+        self.base = full[self.nodes + 1]
+        self.p_lower, self.p_upper = active_power_bounds(cfg.bess, plant.energy_puh, cfg.control.period_h)
+        self.s_sq = cfg.bess.s_max_pu**2
+
+    def voltage(self, p_pu: np.ndarray, q_pu: np.ndarray) -> np.ndarray:
+        """The voltages at ``nodes`` with the setpoints applied through the inverter limits, as ``Plant.measure``
+        (``battery.limit_setpoints`` with this period's P range; a test checks them equal)."""
+        if not (np.isfinite(p_pu).all() and np.isfinite(q_pu).all()):
+            plant = self.plant
+            applied = limit_setpoints(plant.cfg.bess, plant.energy_puh, p_pu, q_pu, plant.cfg.control.period_h)
+            p, q = applied.p_pu, applied.q_pu
+        else:
+            p = np.minimum(np.maximum(p_pu, self.p_lower), self.p_upper)
+            q_limit = np.sqrt(np.maximum(self.s_sq - p**2, 0.0))
+            q = np.minimum(np.maximum(q_pu, -q_limit), q_limit)
+        if self.dense:
+            return self.base + self.sensitivity @ np.concatenate((p, q))
+        f = self.plant.feeder
+        injection = np.zeros((f.m, 2))  # P and Q columns, one triangular solve for both
+        np.add.at(injection, (self.index, 0), p)
+        np.add.at(injection, (self.index, 1), q)
+        flows = f.branch_flows(injection)
+        return self.base - f.path_sum(f.r * flows[:, 0] + f.x * flows[:, 1])[self.nodes]
+
+
+class BatchedRunner:
+    """One zone mode of one feeder in process with the batched kernel; the interface of ``ModeRunner``."""
+
+    def __init__(self, cfg: SystemConfig, feeder: Feeder, mode: str, plant_model: str, soc_initial: float,
+                 injections: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
+                 n_periods: int | None = None, dense_below: int = DENSE_BELOW) -> None:
+        from bess_dist_ctrl.control.inprocess import step_rule  # inprocess chooses this runner: import it late
+
+        if mode not in ZONE_MODES:
+            raise ConfigError("mode", "mode", f"the batched kernel runs the zone modes {ZONE_MODES}, got {mode!r}")
+        self.cfg, self.mode = cfg, mode
+        self.plant = Plant(cfg, feeder, plant_model, soc_initial)
+        self.injections = injections
+        self.n_periods = n_periods
+        self.period = -1
+        models = build_zone_models(cfg, feeder)
+        self.zones = BatchedZones(models, step_rule(cfg, mode), [ZoneLimits.from_config(mo, cfg) for mo in models],
+                                  DualBounds.from_config(cfg, feeder), dense_below)
+        self._response = _LinearResponse(self.plant, self.zones.nodes) if plant_model == "lindistflow" else None
+        self._v_index = self.zones.nodes + 1  # full-vector positions of the flat nodes
+
+    def run_period(self, p_base: np.ndarray | None = None, q_base: np.ndarray | None = None,
+                   record: bool = False) -> PeriodOutcome:
+        """Run the next period to its close, as ``ModeRunner.run_period`` does in a loss-free run."""
+        from bess_dist_ctrl.control.inprocess import IterationRecord, PeriodOutcome
+
+        t = self.period + 1
+        if self.n_periods is not None and t >= self.n_periods:
+            raise ProtocolError(f"the case has {self.n_periods} periods; period {t} is beyond it")
+        if p_base is None:
+            if self.injections is None:
+                raise ProtocolError("BatchedRunner: run_period() needs the period's injections")
+            p_base, q_base = self.injections(t)
+        self.period = t
+        plant, zones, stop = self.plant, self.zones, self.cfg.control.stop_rule
+        plant.set_operating_point(p_base, q_base)
+        zones.begin_period(plant.p_base, plant.q_base, plant.energy_puh)
+        fast = self._response is not None and not record
+        if fast:
+            self._response.begin_period()
+        history = []
+        low, high = PLAUSIBLE_VOLTAGE_PU
+        measurement: PlantMeasurement | None = None
+        k = 0
+        while True:
+            k += 1
+            p_sp, q_sp = zones.compute_setpoints()
+            if fast:
+                v = self._response.voltage(p_sp, q_sp)
+            else:
+                measurement = plant.measure(p_sp, q_sp)
+                v = measurement.voltage_pu[self._v_index]
+            if not (low <= v.min() and v.max() <= high):  # as ZoneRound rejects such a measurement
+                raise ProtocolError(f"in-process round rejected a message: voltage outside the plausible {low}-{high} "
+                                    "p.u.")
+            dv, residual = zones.update(v)
+            if record:
+                voltage = measurement.voltage_pu
+                history.append(IterationRecord(k, float(voltage.max()), float(voltage.min()),
+                                               measurement.flow.loss_eq13_pu, p_sp, q_sp,
+                                               float(np.where(np.isnan(dv), np.inf, dv).max()),
+                                               float(np.where(np.isnan(residual), np.inf, residual).max())))
+            # the plant's stop rule: every zone's figures met (StopRule.met); a NaN never meets it
+            converged = bool(dv.max() < stop.voltage_change_pu and residual.max() < stop.primal_residual_pu)
+            if converged or k >= stop.max_iterations:
+                break
+        if measurement is None or fast:
+            measurement = plant.measure(p_sp, q_sp)
+        applied = measurement.applied
+        regulation = plant.regulation_cost_pu(applied.p_pu)
+        plant.advance(applied)
+        return PeriodOutcome(applied.p_pu.copy(), applied.q_pu.copy(), measurement, k, converged, regulation,
+                             0.0, history)

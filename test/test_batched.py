@@ -1,0 +1,227 @@
+"""The batched kernel (control/batched.py) against the per-agent reference (issue 12, item 3).
+
+The per-agent ZoneAgent code is what the ROS nodes run; the batched kernel must give its iterates to
+1e-12: multipliers, minimisers and setpoints per iteration, the per-zone figures the stop rule reads, the
+restart of the momentum and the divergence back-off; and its runner the studies' results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from bess_dist_ctrl.control.batched import BatchedRunner, BatchedZones, _LinearResponse
+from bess_dist_ctrl.control.dual_ascent import ZoneAgent, ZoneLimits
+from bess_dist_ctrl.control.inprocess import (
+    ModeRunner,
+    mode_runner,
+    neighbour_packets,
+    run_day,
+    run_static,
+    step_rule,
+)
+from bess_dist_ctrl.control.problem import period_problem
+from bess_dist_ctrl.control.rounds import DualBounds, zone_period_data
+from grid_sim_node.choices import DAY
+from grid_sim_node.config import BessSpec, ConfigError, SystemConfig
+from grid_sim_node.feeder import Feeder, synthetic_buses
+from grid_sim_node.numbering import node_number, node_numbers
+from grid_sim_node.plant import Plant
+from grid_sim_node.scenario import case_injections, injections, static_injections
+from grid_sim_node.zones import build_zone_models
+
+TOL = 1e-12
+
+
+def _pair(cfg: SystemConfig, feeder: Feeder, mode: str, dense_below: int | None = None
+          ) -> tuple[list[ZoneAgent], BatchedZones]:
+    models = build_zone_models(cfg, feeder)
+    rule = step_rule(cfg, mode)
+    bounds = DualBounds.from_config(cfg, feeder)
+    agents = []
+    for m in models:
+        agent = ZoneAgent(m, rule)
+        agent.set_dual_box(bounds.theta, bounds.nu, bounds.rho, bounds.kappa)
+        agents.append(agent)
+    kwargs = {} if dense_below is None else {"dense_below": dense_below}
+    batched = BatchedZones(models, rule, [ZoneLimits.from_config(m, cfg) for m in models], bounds, **kwargs)
+    return agents, batched
+
+
+def _lockstep(cfg: SystemConfig, feeder: Feeder, agents: list[ZoneAgent], batched: BatchedZones, plant: Plant,
+              iterations: int) -> dict[str, float]:
+    """Run both for one period in lock step, the plant measuring the agents' setpoints; return the largest gaps."""
+    problem = period_problem(cfg, plant.p_base, plant.q_base, plant.energy_puh)
+    for agent in agents:
+        agent.begin_period(zone_period_data(agent.model, problem))
+    batched.begin_period(plant.p_base, plant.q_base, plant.energy_puh)
+    gaps = dict.fromkeys(("setpoint", "minimiser", "multipliers", "figures"), 0.0)
+    for _ in range(iterations):
+        packets = neighbour_packets(agents)
+        its = [a.compute_setpoint(a.remote_from_packets(packets)) for a in agents]
+        p_ref = np.array([it.p_setpoint_pu for it in its])
+        q_ref = np.array([it.q_setpoint_pu for it in its])
+        p_b, q_b = batched.compute_setpoints()
+        gaps["setpoint"] = max(gaps["setpoint"], np.abs(p_b - p_ref).max(), np.abs(q_b - q_ref).max())
+        pq = batched.minimiser()
+        for z, it in enumerate(its):
+            sl = slice(batched.offsets[z], batched.offsets[z + 1])
+            gaps["minimiser"] = max(gaps["minimiser"], np.abs(pq[0, sl] - it.p_pu).max(),
+                                    np.abs(pq[1, sl] - it.q_pu).max())
+        v = plant.measure(p_ref, q_ref).voltage_pu
+        figures = np.array([a.update(v[a.model.nodes + 1]) for a in agents])
+        dv, res = batched.update(v[batched.nodes + 1])
+        finite = np.isfinite(figures[:, 0])
+        assert np.array_equal(finite, np.isfinite(dv))
+        gaps["figures"] = max(gaps["figures"], np.abs(dv[finite] - figures[finite, 0]).max(initial=0.0),
+                              np.abs(res - figures[:, 1]).max())
+        for z, a in enumerate(agents):
+            gaps["multipliers"] = max(gaps["multipliers"], np.abs(batched.zone_multipliers(z) - a.y.data).max())
+    return gaps
+
+
+@pytest.mark.parametrize("mode", ["distributed", "paper_exact"])
+def test_iterates_equal_the_agents_over_two_periods(cfg: SystemConfig, feeder: Feeder, mode: str) -> None:
+    agents, batched = _pair(cfg, feeder, mode)
+    plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
+    plant.set_operating_point(*static_injections(cfg))
+    gaps = _lockstep(cfg, feeder, agents, batched, plant, 150)
+    plant.advance(plant.measure(*batched.compute_setpoints()).applied)  # a second period: warm start, momentum kept
+    plant.set_operating_point(*case_injections(cfg, DAY, 800))
+    gaps2 = _lockstep(cfg, feeder, agents, batched, plant, 60)
+    assert max(gaps.values()) < TOL and max(gaps2.values()) < TOL, (gaps, gaps2)
+    assert np.abs(batched.y).max() > 1e-3  # the multipliers moved: the comparison is not of zeros
+
+
+def test_sparse_operators_equal_the_agents(cfg: SystemConfig, feeder: Feeder) -> None:
+    """The sparse path that large feeders take, on IEEE 37."""
+    agents, batched = _pair(cfg, feeder, "distributed", dense_below=0)
+    assert not isinstance(batched._minimiser, np.ndarray)
+    plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
+    plant.set_operating_point(*static_injections(cfg))
+    gaps = _lockstep(cfg, feeder, agents, batched, plant, 120)
+    assert max(gaps.values()) < TOL, gaps
+
+
+def test_divergence_back_off_equals_the_agents(cfg: SystemConfig, feeder: Feeder) -> None:
+    """A multiplier far out of place (a forged packet's effect) halves one zone's steps in both codes alike."""
+    agents, batched = _pair(cfg, feeder, "distributed")
+    plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
+    plant.set_operating_point(*static_injections(cfg))
+    _lockstep(cfg, feeder, agents, batched, plant, 30)
+    zone, node = 3, 2
+    agents[zone].y.data[2 * len(agents[zone].model.nodes) + node] += 0.5  # nu upper of a free node
+    batched.y[2 * batched.n + batched.offsets[zone] + node] += 0.5
+    gaps = _lockstep(cfg, feeder, agents, batched, plant, 80)
+    assert max(gaps.values()) < TOL, gaps
+    backoffs = np.array([a.backoffs for a in agents])
+    assert backoffs.sum() > 0 and np.array_equal(backoffs, batched.backoffs)
+
+
+def test_linear_response_equals_the_plant(cfg: SystemConfig, feeder: Feeder) -> None:
+    """The runner's LinDistFlow voltages, dense and sparse, equal Plant.measure's, also for clipped setpoints."""
+    plant = Plant(cfg, feeder, "lindistflow", 0.15)  # near the SoC floor: the P range binds
+    plant.set_operating_point(*static_injections(cfg))
+    nodes = np.arange(feeder.m)[::-1]
+    rng = np.random.default_rng(3)
+    for dense_entries in (40_000, 0):
+        response = _LinearResponse(plant, nodes, dense_entries)
+        assert response.dense == (dense_entries > 0)
+        response.begin_period()
+        for _ in range(20):
+            p, q = rng.uniform(-0.4, 0.4, (2, len(cfg.bess.nodes)))
+            ref = plant.measure(p, q)
+            assert ref.applied.clipped.any()
+            assert np.abs(response.voltage(p, q) - ref.voltage_pu[nodes + 1]).max() < TOL
+
+
+def test_static_and_day_runs_equal_the_round_machines(cfg: SystemConfig) -> None:
+    for mode in ("distributed", "paper_exact"):
+        a, b = run_static(cfg, mode), run_static(cfg, mode, kernel="batched")
+        assert a.iterations == b.iterations and a.converged == b.converged
+        assert np.abs(a.p_pu - b.p_pu).max() < TOL and np.abs(a.q_pu - b.q_pu).max() < TOL
+        assert abs(a.loss_eq13_pu - b.loss_eq13_pu) < TOL and abs(a.regulation_cost_pu - b.regulation_cost_pu) < TOL
+        assert len(a.history) == len(b.history) == a.iterations
+        for ra, rb in zip(a.history, b.history, strict=True):
+            assert ra.iteration == rb.iteration
+            assert abs(ra.v_max_pu - rb.v_max_pu) < TOL and abs(ra.loss_eq13_pu - rb.loss_eq13_pu) < TOL
+            assert np.abs(ra.p_setpoint_pu - rb.p_setpoint_pu).max() < TOL
+            for name in ("max_voltage_change_pu", "primal_residual_pu"):
+                x, y = getattr(ra, name), getattr(rb, name)
+                assert (x == y == np.inf) or abs(x - y) < TOL
+    a = run_day(cfg, "distributed", periods=12)
+    b = run_day(cfg, "distributed", periods=12, kernel="batched")
+    assert np.array_equal(a.iterations, b.iterations)
+    assert np.abs(a.soc - b.soc).max() < TOL and np.abs(a.voltage_pu - b.voltage_pu).max() < TOL
+
+
+@pytest.mark.parametrize("plant_model", ["lindistflow", "distflow"])
+def test_noon_periods_equal_the_round_machines(cfg: SystemConfig, feeder: Feeder, plant_model: str) -> None:
+    """Consecutive periods around the PV peak (the band and the SoC limits bind), on both plants."""
+    first = 700
+
+    def noon(t: int) -> tuple[np.ndarray, np.ndarray]:
+        return case_injections(cfg, DAY, first + t)
+
+    ref = ModeRunner(cfg, feeder, "distributed", plant_model, 0.3, noon)
+    fast = BatchedRunner(cfg, feeder, "distributed", plant_model, 0.3, noon)
+    for _ in range(6):
+        a, b = ref.run_period(), fast.run_period()
+        assert a.iterations == b.iterations and a.converged == b.converged
+        assert np.abs(a.p_pu - b.p_pu).max() < TOL and np.abs(a.q_pu - b.q_pu).max() < TOL
+        assert np.abs(a.measurement.voltage_pu - b.measurement.voltage_pu).max() < TOL
+    assert np.abs(ref.plant.energy_puh - fast.plant.energy_puh).max() < TOL
+
+
+def _synthetic(cfg: SystemConfig, n: int, zone_size: int) -> tuple[SystemConfig, Feeder]:
+    """A radial feeder of ``n`` buses in connected zones of ``zone_size`` (as bench/bench_core.py cuts them)."""
+    buses = synthetic_buses(n, seed=n)
+    feeder = Feeder(buses)
+    owner = np.zeros(feeder.m, dtype=np.int64)
+    sizes: list[int] = []
+    bess = []
+    for k in range(feeder.m):
+        parent = feeder.parent_reduced[k]
+        if parent >= 0 and sizes[owner[parent]] < zone_size:
+            owner[k] = owner[parent]
+            sizes[owner[k]] += 1
+        else:
+            owner[k] = len(sizes)
+            sizes.append(1)
+            bess.append(node_number(k))
+    z = len(sizes)
+    spec = BessSpec(nodes=tuple(bess), p_max_pu=np.full(z, 0.05), s_max_pu=np.full(z, np.hypot(0.05, 0.03)),
+                    energy_capacity_puh=np.ones(z), soc_min=np.full(z, 0.1), soc_max=np.ones(z))
+    zones = {b: tuple(node_numbers(np.flatnonzero(owner == i))) for i, b in enumerate(bess)}
+    control = dataclasses.replace(cfg.control, max_iterations=60)
+    return dataclasses.replace(cfg, buses=buses, bess=spec, zones=zones, pv_nodes=(), source_voltage_pu=1.0,
+                               control=control), feeder
+
+
+@pytest.mark.parametrize("dense_below", [10_000, 0])
+def test_synthetic_feeder_equals_the_round_machines(cfg: SystemConfig, dense_below: int) -> None:
+    """Many zones with several neighbours each, dense and sparse operators."""
+    syn, feeder = _synthetic(cfg, 120, 10)
+
+    def load(t: int) -> tuple[np.ndarray, np.ndarray]:
+        return injections(syn, 0.0, 0.2 + 0.05 * t)
+
+    ref = ModeRunner(syn, feeder, "distributed", "lindistflow", 0.5, load)
+    fast = BatchedRunner(syn, feeder, "distributed", "lindistflow", 0.5, load, dense_below=dense_below)
+    assert len(ref.zones) > 10
+    for _ in range(2):
+        a, b = ref.run_period(), fast.run_period()
+        assert a.iterations == b.iterations
+        assert np.abs(a.p_pu - b.p_pu).max() < TOL and np.abs(a.q_pu - b.q_pu).max() < TOL
+
+
+def test_kernel_choice(cfg: SystemConfig, feeder: Feeder) -> None:
+    with pytest.raises(ConfigError):
+        mode_runner(cfg, feeder, "distributed", "lindistflow", 0.5, kernel="gpu")
+    assert isinstance(mode_runner(cfg, feeder, "distributed", "lindistflow", 0.5, kernel="batched"), BatchedRunner)
+    assert isinstance(mode_runner(cfg, feeder, "centralized", "lindistflow", 0.5, kernel="batched"), ModeRunner)
+    assert isinstance(mode_runner(cfg, feeder, "distributed", "lindistflow", 0.5), ModeRunner)
+    with pytest.raises(ConfigError):
+        BatchedRunner(cfg, feeder, "centralized", "lindistflow", 0.5)
