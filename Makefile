@@ -8,7 +8,7 @@ export PYTHONPATH := $(CURDIR)
 # never let ROS traffic leave this machine
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 
-.PHONY: demo test lint bench clean mutation
+.PHONY: demo test lint bench clean mutation report-check
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,22 @@ mutation: $(STAMP)
 	    '{n[$$2]++; t++} END {for (s in n) printf "%-12s %d\n", s, n[s]; \
 	     printf "score: %d killed of %d mutants (%.1f %%); surviving ones: cd $(MUTATION_DIR) && mutmut results\n", \
 	     n["killed"], t, 100 * n["killed"] / t}'
+
+# The report rendered in a real headless browser (issue 13 part 5), not part of `make test`: Debian's chromium
+# (installed with apt-get if missing; needs root), the report rebuilt from the bags of `make demo` when they are
+# there, then every image must load and nothing may be wider than a 1280 px window; the full-page screenshot is
+# saved beside the report.
+REPORT_DIR ?= out/report
+REPORT_BAGS ?= $(wildcard bags/static_*/metadata.yaml bags/day_*/metadata.yaml)
+report-check: $(STAMP)
+	@command -v chromium >/dev/null 2>&1 || { apt-get update -q && \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends chromium; }
+	@if [ -n "$(REPORT_BAGS)" ]; then \
+	    $(BIN)/python -m bess_dist_ctrl.compare $(dir $(REPORT_BAGS)) --out $(REPORT_DIR); \
+	elif [ ! -f $(REPORT_DIR)/report.html ]; then \
+	    echo "report-check: no bags in bags/ and no $(REPORT_DIR)/report.html: run make demo first" >&2; exit 2; fi
+	$(BIN)/python -m bess_dist_ctrl.analysis.browser_check $(REPORT_DIR)/report.html \
+	    --screenshot $(REPORT_DIR)/report_screenshot.png
 
 clean:
 	rm -rf $(VENV) out

@@ -23,7 +23,8 @@ table.results{width:100%;font-variant-numeric:tabular-nums}
 caption{caption-side:top;text-align:left;font-size:13px;padding:4px 0}
 td,th{border:1px solid #bbb;padding:3px 5px;font-size:13px}
 th{background:#f2f2f2;vertical-align:bottom;font-weight:600}
-table.results td{text-align:right}table.results td:nth-child(-n+2){text-align:left}
+table.results td{text-align:right;white-space:nowrap}
+table.results td:nth-child(-n+2){text-align:left;white-space:normal}
 figure{margin:18px 0}img{max-width:100%;height:auto}figcaption{font-size:13px}"""
 
 
