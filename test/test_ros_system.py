@@ -76,6 +76,8 @@ def check_static_bag(cfg, bag, mode: str, prefix: str = "") -> None:
         assert all(after[b].max_voltage_change_pu < c.stop_voltage_change_pu
                    and after[b].primal_residual_pu < c.stop_primal_residual_pu for b in cfg.bess.nodes)
     check_limits(cfg, msgs, prefix)
+    for b in cfg.bess.nodes:  # bringup took the controllers down through their lifecycle: a hold came last
+        assert Setpoint.from_msg(msgs[f"{prefix}/bess/node_{b}/setpoint"][-1], "bag").iteration == 0
     clock_s = [m.clock.sec + m.clock.nanosec * 1e-9 for m in msgs[f"{prefix}/clock"]]
     assert clock_s == sorted(clock_s) and clock_s[0] == 0.0
 

@@ -7,8 +7,11 @@ Processes: recorder, plant (``grid_sim``), and for ``distributed`` one ``bess_ct
 ``centralized`` one ``central_ctrl``. Bringup itself is a small ROS node: it waits until the
 recorder's subscriptions are in the graph, drives configure/activate through each managed node's
 ``change_state`` service (controllers first, the plant last: activating the plant starts the
-case), waits for the last ``grid/period_summary``, then stops every process with SIGINT (recorder
-last, so the bag closes after the final messages) and prints a one-line JSON summary on stdout.
+case), waits for the last ``grid/period_summary``, then takes the managed nodes down through their
+lifecycle (deactivate, cleanup, shutdown, in reverse order of activation, as a lifecycle manager
+does; a shut-down node's process exits by itself), SIGINTs what is left (the recorder last, so the
+bag closes after the final messages; signals are the last resort for a managed node) and prints a
+one-line JSON summary on stdout.
 Ctrl-C does the same clean stop. The ROS environment (ROS_DOMAIN_ID, discovery range) is inherited;
 the clock is remapped into the namespace (``/clock:=<ns>/clock``) so two feeders do not cross-talk.
 """
@@ -30,8 +33,8 @@ from pathlib import Path
 
 import rclpy
 import yaml
-from lifecycle_msgs.msg import Transition
-from lifecycle_msgs.srv import ChangeState
+from lifecycle_msgs.msg import State, Transition
+from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy._rclpy_pybind11 import NodeNameNonExistentError
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
@@ -98,6 +101,34 @@ def params_file_value(path: Path, name: str, default: float) -> float:
     return float(value)
 
 
+class Progress:
+    """Progress of a long run on stderr: periods done of total, rate and ETA; on a terminal one line
+    rewritten at most twice a second, otherwise a line every ~10 % (logs, make)."""
+
+    def __init__(self, total: int, what: str, stream: object = sys.stderr) -> None:
+        self.total, self.what, self.stream = max(total, 1), what, stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self.t0: float | None = None
+        self._last_s = -1.0
+        self._last_tenth = 0
+
+    def update(self, done: int) -> None:
+        now = time.monotonic()
+        if self.t0 is None:
+            self.t0 = now
+        tenth = 10 * done // self.total
+        if self.tty and now - self._last_s < 0.5 and done < self.total:
+            return
+        if not self.tty and tenth <= self._last_tenth and done < self.total:
+            return
+        self._last_s, self._last_tenth = now, tenth
+        rate = done / (now - self.t0) if now > self.t0 else 0.0
+        eta = f"{(self.total - done) / rate:.0f} s" if rate > 0 else "?"
+        line = f"{self.what} {done}/{self.total} ({100 * done // self.total} %), {rate:.1f} periods/s, ETA {eta}"
+        end = "\n" if not self.tty or done >= self.total else ""
+        print(("\r" if self.tty else "") + line, end=end, file=self.stream, flush=True)
+
+
 @dataclass
 class Launch:
     """What a program driving bringup from Python (the fault campaign) may add to a run; the command
@@ -144,6 +175,7 @@ class Bringup:
             self.auth_params = {"keystore": self.keystore, "run_id": create_keys(self.keystore, self.cfg)}
         self.running = False  # every node is active and the case is under way
         self.cpu_s: dict[str, float | None] = {}  # CPU seconds per child process at the end of the case
+        self.stopping = False  # the run is over: children exit as they are taken down
         self.reported_exits: set[str] = set()
         self.summaries: dict[int, PeriodSummary] = {}
         self.summary_log: list[tuple[float, PeriodSummary]] = []  # (steady s, summary) in arrival order
@@ -151,6 +183,7 @@ class Bringup:
         self._in_hook = False
         self.spawned: dict[str, tuple[str, dict[str, object], str]] = {}  # name -> (module, params, params file)
         self.n_periods = args.periods or self.cfg.case_periods(args.case) - args.first_period
+        self.progress = Progress(self.n_periods, "bringup: period")
         # activation may itself wait match_timeout_s (as the nodes' parameter files set it) for its peers
         self.transition_timeout_s = timing.transition_timeout_s(max(
             params_file_value(PARAMS_DIR / f, "match_timeout_s", timing.MATCH_TIMEOUT_S)
@@ -223,7 +256,7 @@ class Bringup:
         its BESS goes to local fallback at the next round deadline and the feeder carries on (a controller
         restarted by its supervisor rejoins by itself)."""
         for name, proc in self.procs:
-            if proc.poll() is None or name in self.reported_exits:
+            if proc.poll() is None or name in self.reported_exits or self.stopping:
                 continue
             if name in self.launch.tolerated_exits:
                 self.reported_exits.add(name)
@@ -262,14 +295,55 @@ class Bringup:
         end = time.monotonic() + seconds
         self._spin_until(node, lambda: time.monotonic() >= end, seconds + 1.0, "nothing")
 
-    def change_state(self, node: Node, target: str, transition: int) -> None:
+    def change_state(self, node: Node, target: str, transition: int, timeout_s: float | None = None) -> None:
+        """Drive ``target`` through one lifecycle transition; LaunchError if it fails or times out."""
         client = node.create_client(ChangeState, f"{self.ns}/{target}/change_state")
-        self._spin_until(node, lambda: client.service_is_ready(), timing.SERVICE_TIMEOUT_S, f"{target}/change_state")
-        future = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
-        self._spin_until(node, future.done, self.transition_timeout_s, f"{target} transition {transition}")
-        if not future.result().success:
-            raise LaunchError(f"{target}: transition {transition} failed (see its log for the reason)")
-        node.destroy_client(client)
+        try:
+            self._spin_until(node, lambda: client.service_is_ready(), timeout_s or timing.SERVICE_TIMEOUT_S,
+                             f"{target}/change_state")
+            future = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
+            self._spin_until(node, future.done, timeout_s or self.transition_timeout_s,
+                             f"{target} transition {transition}")
+            if not future.result().success:
+                raise LaunchError(f"{target}: transition {transition} failed (see its log for the reason)")
+        finally:
+            node.destroy_client(client)
+
+    def get_state(self, node: Node, target: str, timeout_s: float) -> int:
+        """The primary lifecycle state id of ``target``; LaunchError if it does not answer in ``timeout_s``."""
+        client = node.create_client(GetState, f"{self.ns}/{target}/get_state")
+        try:
+            self._spin_until(node, lambda: client.service_is_ready(), timeout_s, f"{target}/get_state")
+            future = client.call_async(GetState.Request())
+            self._spin_until(node, future.done, timeout_s, f"{target}'s lifecycle state")
+            return int(future.result().current_state.id)
+        finally:
+            node.destroy_client(client)
+
+    def lifecycle_down(self, node: Node, managed: list[str]) -> list[str]:
+        """Deactivate, clean up and shut down every managed node, in reverse order of activation, as a
+        lifecycle manager does (a shut-down node's process then exits by itself); the names of those
+        that did not go down this way (the caller signals them)."""
+        alive = {name for name, proc in self.procs if proc.poll() is None}
+        down = {State.PRIMARY_STATE_ACTIVE: (Transition.TRANSITION_DEACTIVATE, Transition.TRANSITION_CLEANUP,
+                                             Transition.TRANSITION_UNCONFIGURED_SHUTDOWN),
+                State.PRIMARY_STATE_INACTIVE: (Transition.TRANSITION_CLEANUP,
+                                               Transition.TRANSITION_UNCONFIGURED_SHUTDOWN),
+                State.PRIMARY_STATE_UNCONFIGURED: (Transition.TRANSITION_UNCONFIGURED_SHUTDOWN,)}
+        failed = []
+        for name in reversed(managed):
+            if name not in alive:
+                continue
+            try:
+                # from the state it is in (an operator may have deactivated it): a transition that is not
+                # registered for that state makes rclpy's lifecycle service raise inside the node
+                for transition in down.get(self.get_state(node, name, timing.STOP_TIMEOUT_S), ()):
+                    self.change_state(node, name, transition, timeout_s=timing.STOP_TIMEOUT_S)
+            except LaunchError as err:
+                print(f"bringup: {name} did not go down through its lifecycle ({err}); signalling it",
+                      file=sys.stderr)
+                failed.append(name)
+        return failed
 
     def _recorder_ready(self, node: Node) -> bool:
         try:
@@ -293,6 +367,7 @@ class Bringup:
             for name in managed:
                 self.change_state(node, name, Transition.TRANSITION_ACTIVATE)
             t_active = time.monotonic()
+            self.progress.t0 = t_active
             self.running = True
             self._lower_priority_of_non_round_processes()
             self._spin_until(node, self._case_done, self.args.timeout, "the last period summary")
@@ -302,7 +377,12 @@ class Bringup:
             while time.monotonic() < end:
                 rclpy.spin_once(node, timeout_sec=0.05)
         finally:
-            codes = self.stop()
+            going = []  # managed nodes shut down through their lifecycle: their processes exit by themselves
+            self.stopping = True
+            if self.running:  # every node came up: take them down through their lifecycle first
+                failed = self.lifecycle_down(node, managed)
+                going = [n for n in managed if n not in failed]
+            codes = self.stop(going)
             node.destroy_node()
             if self.keystore is not None:
                 shutil.rmtree(self.keystore, ignore_errors=True)
@@ -321,11 +401,18 @@ class Bringup:
         s = PeriodSummary.from_msg(msg, topics.PERIOD_SUMMARY)
         self.summaries[s.period] = s
         self.summary_log.append((time.monotonic(), s))
+        if not getattr(self.args, "quiet", False):
+            self.progress.update(len(self.summary_log))
 
-    def stop(self) -> dict[str, int | None]:
-        """SIGINT every child (recorder last) and wait; kill only what does not stop within STOP_TIMEOUT_S."""
+    def stop(self, exiting: list[str] | tuple[str, ...] = ()) -> dict[str, int | None]:
+        """Wait (at most STOP_TIMEOUT_S) for the processes in ``exiting`` to end by themselves (managed nodes
+        shut down through their lifecycle); SIGINT what still runs (the recorder last, so the bag closes after
+        the final messages); kill only what does not stop within STOP_TIMEOUT_S after that."""
         codes: dict[str, int | None] = {}
         ordered = [p for p in self.procs if p[0] != "recorder"] + [p for p in self.procs if p[0] == "recorder"]
+        end = time.monotonic() + timing.STOP_TIMEOUT_S
+        while time.monotonic() < end and any(p.poll() is None for n, p in ordered if n in exiting):
+            time.sleep(timing.STOP_POLL_S)
         for group in (ordered[:-1], ordered[-1:]):
             for _, proc in group:
                 if proc.poll() is None:
@@ -340,29 +427,66 @@ class Bringup:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--mode", choices=PLANT_MODES, required=True)
-    ap.add_argument("--case", choices=CASES, required=True)
+    """bringup's command line, parsed."""
+    return build_parser().parse_args(argv)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """bringup's argument parser (every option with its help text)."""
+    ap = argparse.ArgumentParser(prog="python -m bess_dist_ctrl.bringup", description=__doc__.splitlines()[0])
+    ap.add_argument("--mode", choices=PLANT_MODES, required=True,
+                    help="which controllers answer: distributed (one process per BESS), centralized, none")
+    ap.add_argument("--case", choices=CASES, required=True, help="static (one period) or day (24 h)")
     ap.add_argument("--bag", required=True, help="output bag directory (must not exist, unless --overwrite)")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing bag directory at --bag")
-    ap.add_argument("--namespace", default="")
-    ap.add_argument("--plant", choices=PLANT_MODELS, default="lindistflow")
+    ap.add_argument("--namespace", default="", help="ROS namespace of the whole feeder, e.g. /feeder_a")
+    ap.add_argument("--plant", choices=PLANT_MODELS, default="lindistflow",
+                    help="the plant's power flow (default lindistflow)")
     ap.add_argument("--periods", type=int, default=0, help="run only N periods (0 = the rest of the case)")
     ap.add_argument("--first-period", type=int, default=0, help="start at this period of the case (default 0)")
     ap.add_argument("--real-time-factor", type=float, default=0.0, help="0: lock-step, as fast as the rounds go "
                     "(default); F > 0: a period lasts period_s / F wall seconds and closes on time")
-    ap.add_argument("--config", default=str(DEFAULT_SYSTEM_FILE))
+    ap.add_argument("--config", default=str(DEFAULT_SYSTEM_FILE), help="the system file (default config/system.yaml)")
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds to wait for the case to finish")
+    ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     ap.add_argument("--keystore", default="", help="use this keystore (python -m bess_dist_ctrl.keys create DIR) "
                     "instead of a fresh per-run one")
     ap.add_argument("--no-authentication", dest="authentication", action="store_false",
                     help="run without message authentication (reported as WARN by every node); default: a fresh "
                          "per-run keystore")
-    return ap.parse_args(argv)
+    return ap
+
+
+def check_args(args: argparse.Namespace) -> str | None:
+    """What is wrong with the command line, before any process starts or any bag is touched; None if fine."""
+    if args.periods < 0:
+        return f"--periods must be 0 (the rest of the case) or more, got {args.periods}"
+    if args.first_period < 0:
+        return f"--first-period must be 0 or more, got {args.first_period}"
+    if not (0.0 <= args.real_time_factor < float("inf")):
+        return f"--real-time-factor must be a finite number >= 0, got {args.real_time_factor}"
+    if not args.timeout > 0:
+        return f"--timeout must be positive, got {args.timeout}"
+    try:
+        cfg = load_system(args.config)
+    except BessError as err:
+        return str(err)
+    full = cfg.case_periods(args.case)
+    left = full - args.first_period
+    if left < 1:
+        return f"--first-period {args.first_period} is beyond the {args.case} case's {full} periods"
+    if args.periods > left:
+        return f"--periods {args.periods}: the {args.case} case has {left} periods from period {args.first_period}"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m bess_dist_ctrl.bringup``."""
     args = parse_args(argv)
+    problem = check_args(args)
+    if problem:
+        print(f"bringup: {problem}", file=sys.stderr)
+        return 2
     bag = Path(args.bag)
     if bag.exists() and not args.overwrite:
         print(f"bringup: bag {args.bag} exists already (pass --overwrite to replace it)", file=sys.stderr)

@@ -62,6 +62,7 @@ class ManagedNode(LifecycleNode):
         declare_common(self)
         self.entities = Entities(self)
         self.round: object | None = None
+        self.finalized = False  # shut down through the lifecycle: nothing left to do, the process ends
 
     def on_cleanup(self, state: object) -> TransitionCallbackReturn:
         """Destroy what configure created."""
@@ -70,9 +71,10 @@ class ManagedNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: object) -> TransitionCallbackReturn:
-        """Cleanup from any state, after the node's last report."""
+        """Cleanup from any state, after the node's last report; the process then exits (run_node)."""
         if self.round is not None:
             self.last_words()
+        self.finalized = True
         return self.on_cleanup(state)
 
     def last_words(self) -> None:
@@ -329,7 +331,8 @@ def flush_publishers(node: Node, timeout_s: float = timing.FLUSH_TIMEOUT_S) -> b
 
 
 def run_node(factory: Callable[[], Node]) -> int:
-    """Spin a node until SIGINT/SIGTERM; destroy it cleanly; return a process exit code.
+    """Spin a node until SIGINT/SIGTERM (or, for a managed node, its lifecycle shutdown); destroy it
+    cleanly; return a process exit code.
 
     The executor spins inside rclpy (``spin_until_future_complete``), not in a Python loop of
     ``spin_once`` calls: with the events executor that halves the CPU of every message received
@@ -350,7 +353,7 @@ def run_node(factory: Callable[[], Node]) -> int:
         stopped = Future()
 
         def _poll_stop() -> None:
-            if (stop.is_set() or not rclpy.ok()) and not stopped.done():
+            if (stop.is_set() or getattr(node, "finalized", False) or not rclpy.ok()) and not stopped.done():
                 stopped.set_result(True)
 
         node.create_timer(timing.STOP_POLL_S, _poll_stop, clock=Clock(clock_type=ClockType.STEADY_TIME))
