@@ -94,6 +94,7 @@ class BatchedZones:
         z_count = len(models)
         sizes = np.array([len(mo.nodes) for mo in models], dtype=np.int64)
         self.offsets = np.r_[0, np.cumsum(sizes)].astype(np.int64)
+        self._sizes = sizes
         self._starts = self.offsets[:-1]
         n = int(self.offsets[-1])
         self.n, self.z = n, z_count
@@ -304,7 +305,9 @@ class BatchedZones:
                 self._since_bound = int(since.max())
                 if self._since_bound >= len(_NESTEROV_COEF):
                     _extend_nesterov(self._since_bound)
-            ahead *= _NESTEROV_COEF[since][self._zone_of_y]
+            coef = _NESTEROV_COEF[since]
+            ahead[:6 * n].reshape(6, n)[...] *= np.repeat(coef, self._sizes)  # per zone, on every block
+            ahead[6 * n:].reshape(2, z)[...] *= coef
             y_next = np.add(y_new, ahead, out=ahead)
             np.maximum(y_next, self.lower_bound, out=y_next)
             np.minimum(y_next, self.upper_bound, out=y_next)
