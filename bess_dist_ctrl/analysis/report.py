@@ -62,8 +62,9 @@ def git_revision(repo: Path | None = None) -> str:
 
 LINE_KEY = ("In Figs. 5, 7, 8, 9 and 13 the centralised run is drawn wide, pale and solid underneath, the "
             "distributed run narrow, dashed and with open circles on top of it, and a run without BESS dotted "
-            "grey; where the two controllers agree their curves lie on each other, so the panel below each of "
-            "these figures plots distributed minus centralised, with its largest magnitude in the legend.")
+            "grey. Where the two controllers agree their curves lie on each other, so wherever both ran a panel "
+            "below the figure plots distributed minus centralised, with its largest magnitude in the legend. "
+            "Limit lines are red and dashed, each named in its legend.")
 
 
 def write_report(path: Path, tables: Sequence[Table], figures: Sequence[Figure], messages: Sequence[str],
