@@ -52,17 +52,6 @@ def _digest(key: bytes, run_id: str, topic: str, dims: cdr.Dims, data: np.ndarra
     return hmac.digest(key, _header(run_id, topic, dims) + payload, "sha256").hex()
 
 
-def split_tags(dims: cdr.Dims) -> tuple[cdr.Dims, dict[str, tuple[str, str]]]:
-    """The data dims and the tags ({receiver: (run id, hex)}) of a decoded message's dims."""
-    data_dims = cdr.without_tags(dims)
-    tags: dict[str, tuple[str, str]] = {}
-    for label, _, _ in dims[len(data_dims):]:
-        parts = label.split(":")
-        if len(parts) == 4:
-            tags[parts[1]] = (parts[2], parts[3])
-    return data_dims, tags
-
-
 @dataclass(frozen=True)
 class Authenticator:
     """One node's keys: it signs what it sends and verifies what it receives."""
@@ -106,31 +95,41 @@ class Authenticator:
     def sign(self, topic: str, dims: cdr.Dims, data: np.ndarray, receivers: list[str] | tuple[str, ...]) -> bytes:
         """The CDR bytes of the message with one tag per receiver."""
         values = np.ascontiguousarray(data, dtype="<f8")
-        tags = tuple((f"{TAG_PREFIX}{r}:{self.run_id}:{_digest(self.keys[r], self.run_id, topic, dims, values)}",
-                      0, 0) for r in receivers)
-        return cdr.encode(dims + tags, values)
+        covered = _header(self.run_id, topic, dims) + values.tobytes()
+        return cdr.encode_tagged(dims, values, [(_tag_head(r, self.run_id),
+                                                 hmac.digest(self.keys[r], covered, "sha256").hex().encode())
+                                                for r in receivers])
 
     def verify(self, topic: str, raw: bytes, sender: str) -> cdr.ArrayView:
         """Raise :class:`MessageRejected` unless ``raw`` carries this node's tag from ``sender`` for this run;
-        return the decoded bytes (the messages' ``from_msg`` take them, so a packet is decoded once)."""
+        return the decoded data without the tags (the messages' ``from_msg`` take it, so a packet is decoded
+        once)."""
         try:
-            view = cdr.decode(raw)
+            view, tags = cdr.decode_tags(raw)
         except cdr.MalformedCdrError as err:
             raise MessageRejected(topic, f"not a serialised Float64MultiArray: {err}") from err
-        dims, tags = split_tags(view.dims)
-        tag = tags.get(self.node)
+        mine = _tag_head(self.node, "")  # "mac:<this node>:", then the run id and ":"
+        tag = next(((head, digits) for head, digits in tags if head.startswith(mine)), None)
         if tag is None:
             raise MessageRejected(topic, f"unauthenticated: no tag for {self.node}")
-        run_id, hexdigest = tag
+        head, digits = tag
+        run_id = head[len(mine):-1]
         if run_id != self.run_id:
             raise MessageRejected(topic, f"from run {run_id}, not this run ({self.run_id}): replayed or stale")
         key = self.keys.get(sender)
         if key is None:
             raise MessageRejected(topic, f"no key for the link {sender} -> {self.node}")
-        # as bytes: compare_digest refuses str with non-ASCII characters, which a corrupted tag may hold
-        if not hmac.compare_digest(_digest(key, run_id, topic, dims, view.data).encode(), hexdigest.encode()):
+        # bytes against bytes: a corrupted tag may hold anything, compare_digest refuses non-ASCII str
+        if not hmac.compare_digest(_digest(key, run_id, topic, view.dims, view.data).encode(), digits):
             raise MessageRejected(topic, f"tag does not verify: not from {sender}, or altered on the way")
         return view
+
+
+@lru_cache(maxsize=1024)
+def _tag_head(receiver: str, run_id: str) -> str:
+    """The label of a tag for ``receiver`` up to its digest ("mac:<receiver>:<run id>:"; the run id empty:
+    the part every tag for ``receiver`` starts with)."""
+    return f"{TAG_PREFIX}{receiver}:{run_id}:" if run_id else f"{TAG_PREFIX}{receiver}:"
 
 
 def create_keystore(directory: Path | str, links: list[tuple[str, str]], run_id: str | None = None) -> str:

@@ -33,7 +33,7 @@ _U32X2 = struct.Struct("<II")
 _HEADER = len(CDR_LE_HEADER)
 
 
-__all__ = ["ArrayView", "Dims", "MalformedCdrError", "decode", "encode"]
+__all__ = ["ArrayView", "Dims", "MalformedCdrError", "Tag", "decode", "decode_tags", "encode", "encode_tagged"]
 
 
 Dims = tuple[tuple[str, int, int], ...]  # (label, size, stride) of each MultiArrayDimension
@@ -97,11 +97,52 @@ def encode(dims: Dims, data: np.ndarray, data_offset: int = 0) -> bytes:
     body = _dim_chunks(data_dims)
     if len(data_dims) != len(dims):
         body += b"".join(_dim_chunk(*d) for d in dims[len(data_dims):])
-    prefix = b"".join((CDR_LE_HEADER, _U32.pack(len(dims)), body, _U32.pack(data_offset)))
-    values = np.ascontiguousarray(data, dtype="<f8")
+    return _assemble(len(dims), body, data_offset, np.ascontiguousarray(data, dtype="<f8"))
+
+
+def _assemble(n_dims: int, body: bytes, data_offset: int, values: np.ndarray) -> bytes:
+    prefix = b"".join((CDR_LE_HEADER, _U32.pack(n_dims), body, _U32.pack(data_offset)))
     count = _U32.pack(len(values))
     pad = b"\x00" * _pad(len(prefix) - _HEADER + 4, 8) if len(values) else b""
     return b"".join((prefix, count, pad, values.tobytes()))
+
+
+Tag = tuple[str, bytes]  # an authentication tag: its label head "mac:<receiver>:<run id>:" and its 64 hex digits
+
+
+@lru_cache(maxsize=1024)
+def _tag_parts(head: str) -> tuple[bytes, bytes]:
+    """The bytes of a tag dimension with label head ``head`` before and after its 64 hex digits."""
+    chunk = _dim_chunk(head + "0" * TAG_VARIABLE, 0, 0)
+    start = 4 + len(head.encode("utf-8"))
+    return chunk[:start], chunk[start + TAG_VARIABLE:]
+
+
+def encode_tagged(dims: Dims, values: np.ndarray, tags: tuple[Tag, ...] | list[Tag]) -> bytes:
+    """:func:`encode` of ``dims`` (no tags among them) and float64 ``values`` with one tag dimension per
+    (label head, 64 hex digit bytes) appended: the tags' fixed bytes are cached per head."""
+    parts = [_dim_chunks(dims)]
+    for head, digits in tags:
+        before, after = _tag_parts(head)
+        parts += (before, digits, after)
+    return _assemble(len(dims) + len(tags), b"".join(parts), 0, values)
+
+
+def decode_tags(raw: bytes | bytearray | memoryview) -> tuple[ArrayView, tuple[Tag, ...]]:
+    """:func:`decode` with the trailing authentication tags split off: the view of the data dims only, and
+    (label head, hex digit bytes) of each tag. MalformedCdrError if the bytes are not a Float64MultiArray."""
+    raw = bytes(raw) if not isinstance(raw, bytes) else raw
+    plan = next((p for p in _PLANS.get(len(raw), ()) if _same_prefix(raw, p)), None)
+    if plan is not None and plan.tags and plan.tags[0][0] == len(plan.dims) - len(plan.tags):
+        n = plan.tags[0][0]  # the usual case: tags trailing, cut out of the bytes without decoding labels
+        return (ArrayView(plan.dims[:n], plan.data_offset,
+                          np.frombuffer(raw, dtype="<f8", count=plan.n_data, offset=plan.data_pos)),
+                tuple((head, raw[start:end]) for _, head, start, end in plan.tags))
+    view = decode(raw)
+    data_dims = without_tags(view.dims)
+    tags = tuple((label[:-TAG_VARIABLE], label[-TAG_VARIABLE:].encode("utf-8"))
+                 for label, _, _ in view.dims[len(data_dims):] if len(label) > TAG_VARIABLE)
+    return ArrayView(data_dims, view.data_offset, view.data), tags
 
 
 def decode(raw: bytes | bytearray | memoryview) -> ArrayView:
