@@ -45,8 +45,8 @@ mutation: $(STAMP)
 
 # The report rendered in a real headless browser (issue 13 part 5), not part of `make test`: Debian's chromium
 # (installed with apt-get if missing; needs root), the report rebuilt from the bags of `make demo` when they are
-# there, then every image must load and nothing may be wider than a 1280 px window; the full-page screenshot is
-# saved beside the report.
+# there, then every image must load and nothing may be wider than a 1280 px window, nor than a 720 px one (an A4
+# page's printable width); the full-page screenshots are saved beside the report.
 REPORT_DIR ?= out/report
 REPORT_BAGS ?= $(wildcard bags/static_*/metadata.yaml bags/day_*/metadata.yaml)
 report-check: $(STAMP)
@@ -58,6 +58,8 @@ report-check: $(STAMP)
 	    echo "report-check: no bags in bags/ and no $(REPORT_DIR)/report.html: run make demo first" >&2; exit 2; fi
 	$(BIN)/python -m bess_dist_ctrl.analysis.browser_check $(REPORT_DIR)/report.html \
 	    --screenshot $(REPORT_DIR)/report_screenshot.png
+	$(BIN)/python -m bess_dist_ctrl.analysis.browser_check $(REPORT_DIR)/report.html --window-width 720 \
+	    --screenshot $(REPORT_DIR)/report_screenshot_720px.png
 
 clean:
 	rm -rf $(VENV) out

@@ -82,3 +82,13 @@ def test_a_page_where_the_probe_never_reported_is_an_error(tmp_path, report, cap
 def test_no_browser_is_an_error_naming_it(tmp_path, report, capsys):
     assert browser_check.main([str(report), "--browser", str(tmp_path / "no-such-browser")]) == 2
     assert "no browser" in capsys.readouterr().err
+
+
+def test_the_window_width_is_the_one_asked_for(tmp_path, report, capsys):
+    shot = tmp_path / "narrow.png"
+    narrow = {**GOOD, "window_width": 720, "page_width": 720}
+    args = [str(report), "--window-width", "720", "--screenshot", str(shot),
+            "--browser", str(fake_browser(tmp_path, narrow))]
+    assert browser_check.main(args) == 0
+    with Image.open(shot) as img:
+        assert img.width == 720

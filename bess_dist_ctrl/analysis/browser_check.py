@@ -118,14 +118,14 @@ def _run(browser: str, args: Sequence[str], profile: Path) -> str:
     return done.stdout
 
 
-def probe(report: Path, browser: str, workdir: Path) -> dict:
+def probe(report: Path, browser: str, workdir: Path, width: int = WINDOW_WIDTH) -> dict:
     """Load a copy of ``report`` with the probe script in the browser; return the probe's findings."""
     page = report.read_text()
     if "</body>" not in page:
         raise BrowserError(f"{report}: no </body> in the page")
     copy = workdir / "probe.html"
     copy.write_text(page.replace("</body>", PROBE + "</body>", 1))
-    dom = _run(browser, [f"--window-size={WINDOW_WIDTH},{PROBE_HEIGHT}", "--virtual-time-budget=20000",
+    dom = _run(browser, [f"--window-size={width},{PROBE_HEIGHT}", "--virtual-time-budget=20000",
                          "--run-all-compositor-stages-before-draw", "--dump-dom", copy.as_uri()],
                workdir / "profile-probe")
     start = dom.find(f'<pre id="{PROBE_ID}">')
@@ -135,14 +135,15 @@ def probe(report: Path, browser: str, workdir: Path) -> dict:
     return json.loads(text.replace("&quot;", '"').replace("&lt;", "<").replace("&gt;", ">").replace("&amp;", "&"))
 
 
-def screenshot(report: Path, browser: str, png: Path, height: int, workdir: Path) -> tuple[int, int]:
+def screenshot(report: Path, browser: str, png: Path, height: int, workdir: Path, width: int = WINDOW_WIDTH
+               ) -> tuple[int, int]:
     """Render ``report`` itself to ``png`` as one full-page image; return its size in pixels."""
     from PIL import Image
 
     png.parent.mkdir(parents=True, exist_ok=True)
     png.unlink(missing_ok=True)
     height = max(PROBE_HEIGHT, min(height, MAX_SCREENSHOT_HEIGHT))
-    _run(browser, [f"--window-size={WINDOW_WIDTH},{height}", "--virtual-time-budget=20000",
+    _run(browser, [f"--window-size={width},{height}", "--virtual-time-budget=20000",
                    f"--screenshot={png}", report.resolve().as_uri()], workdir / "profile-shot")
     if not png.is_file():
         raise BrowserError(f"{browser} wrote no screenshot {png}")
@@ -151,17 +152,19 @@ def screenshot(report: Path, browser: str, png: Path, height: int, workdir: Path
         return img.size
 
 
-def check(report: Path, shot: Path | None, browser_name: str | None = None) -> BrowserCheck:
-    """Probe ``report`` in the browser and (if ``shot``) save its screenshot; return the findings."""
+def check(report: Path, shot: Path | None, browser_name: str | None = None, width: int = WINDOW_WIDTH
+          ) -> BrowserCheck:
+    """Probe ``report`` in a ``width`` px wide browser window and (if ``shot``) save its screenshot; return the
+    findings."""
     browser = find_browser(browser_name)
     with tempfile.TemporaryDirectory(prefix="report-check-") as tmp:
-        found = probe(report, browser, Path(tmp))
+        found = probe(report, browser, Path(tmp), width)
         result = BrowserCheck(str(report), browser, int(found["images"]), int(found["loaded"]), list(found["failed"]),
                               int(found["window_width"]), int(found["page_width"]), int(found["page_height"]),
                               int(found["widest_table"]), int(found["tables_overflowing"]))
         if shot is not None:
             result.screenshot = str(shot)
-            result.screenshot_size = screenshot(report, browser, shot, result.page_height, Path(tmp))
+            result.screenshot_size = screenshot(report, browser, shot, result.page_height, Path(tmp), width)
     return result
 
 
@@ -173,12 +176,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--screenshot", type=Path, default=None,
                         help="where to save a full-page PNG of the rendered report (default: none)")
     parser.add_argument("--browser", default=None, help="browser executable (default: chromium on PATH)")
+    parser.add_argument("--window-width", type=int, default=WINDOW_WIDTH,
+                        help=f"width of the browser window in px, which nothing may exceed (default {WINDOW_WIDTH})")
     args = parser.parse_args(argv)
     if not args.report.is_file():
         print(f"error: {args.report}: no such report (make demo writes out/report/report.html)", file=sys.stderr)
         return 2
     try:
-        result = check(args.report, args.screenshot, args.browser)
+        result = check(args.report, args.screenshot, args.browser, args.window_width)
     except BrowserError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -23,8 +23,11 @@ table.results{width:100%;font-variant-numeric:tabular-nums}
 caption{caption-side:top;text-align:left;font-size:13px;padding:4px 0}
 td,th{border:1px solid #bbb;padding:3px 5px;font-size:13px}
 th{background:#f2f2f2;vertical-align:bottom;font-weight:600}
-table.results td{text-align:right;white-space:nowrap}
-table.results td:nth-child(-n+2){text-align:left;white-space:normal}
+table.results td{text-align:right}table.results td:nth-child(-n+2){text-align:left}
+@media (min-width:1000px){table.results td{white-space:nowrap}table.results td:nth-child(2){white-space:normal}}
+@media (max-width:999px){table.results td:first-child{overflow-wrap:anywhere}}
+@media (max-width:900px){td,th{font-size:11px;padding:2px 3px}}
+@media print{body{max-width:none}td,th{font-size:9pt;padding:1px 3px}figure{break-inside:avoid}}
 figure{margin:18px 0}img{max-width:100%;height:auto}figcaption{font-size:13px}"""
 
 
