@@ -72,7 +72,7 @@ def main() -> int:
     done = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.compare", *bags, "--out", str(report)], cwd=ROOT)
     if done.returncode != 0:
         return done.returncode
-    print(f"report: {report / 'report.html'}")
+    print(f"report: {report / 'report.html'} (make report-check renders it in headless Chromium and checks it)")
     return 0
 
 
