@@ -47,7 +47,7 @@ LAYOUTS: dict[str, tuple[tuple[str, str], ...]] = {
     "grid/period_summary": (("iterations", "count"), ("loss_eq13_pu", "pu"), ("loss_physical_pu", "pu"),
                             ("regulation_cost_pu", "pu"), ("v_max_pu", "pu"), ("v_min_pu", "pu"),
                             ("bess_nodes", "node"), ("p_applied_pu", "pu"), ("q_applied_pu", "pu"),
-                            ("soc", "fraction"), ("bess_mode", "code")),
+                            ("soc", "fraction"), ("bess_mode", "code"), ("converged", "flag")),
 }
 
 

@@ -321,11 +321,12 @@ class PeriodSummary(_Labelled):
     q_applied_pu: np.ndarray
     soc: np.ndarray
     bess_mode: np.ndarray  # per BESS: protocol.OPTIMISED, FALLBACK or HELD (what drove it this period)
+    converged: bool = True  # the stop rule was met (not the iteration cap, nor the period's time running out)
 
     def _blocks(self) -> list:
         return [self.iterations, self.loss_eq13_pu, self.loss_physical_pu, self.regulation_cost_pu,
                 self.v_max_pu, self.v_min_pu, self.bess_nodes, self.p_applied_pu, self.q_applied_pu,
-                self.soc, self.bess_mode]
+                self.soc, self.bess_mode, float(self.converged)]
 
     @classmethod
     def from_msg(cls, msg, topic: str, valid_bess: set[int] | None = None) -> PeriodSummary:
@@ -338,7 +339,7 @@ class PeriodSummary(_Labelled):
                                          "v_max_pu", "v_min_pu")}
         return cls(d.period, d.iteration, d.stamp_s, int(s.pop("iterations")), **s, bess_nodes=bess,
                    p_applied_pu=b["p_applied_pu"].copy(), q_applied_pu=b["q_applied_pu"].copy(), soc=b["soc"].copy(),
-                   bess_mode=b["bess_mode"].astype(int))
+                   bess_mode=b["bess_mode"].astype(int), converged=bool(b["converged"][0] == 1.0))
 
 
 @dataclass(frozen=True)

@@ -384,7 +384,7 @@ class PlantRound:
         actions.append(Send(topics.PERIOD_SUMMARY, PeriodSummary(
             t, 0, stamp, iterations, measurement.flow.loss_eq13_pu, measurement.flow.loss_physical_pu, regulation,
             float(v.max()), float(v.min()), self.bess_nodes, applied.p_pu, applied.q_pu, soc,
-            np.array(modes, dtype=float))))
+            np.array(modes, dtype=float), converged)))
         for z, b in enumerate(self.bess_nodes):
             actions.append(Send(topics.battery_state(b), BatteryReading(t, stamp, b, float(soc[z]),
                                                                         float(applied.p_pu[z]))))

@@ -14,7 +14,7 @@ from bess_dist_ctrl.control.inprocess import ModeRunner, run_static
 from bess_dist_ctrl.control.rounds import NeighboursMissing, PlantLost, ZonePeriodReport
 from bess_msgs_py import topics
 from bess_msgs_py.errors import ProtocolError
-from bess_msgs_py.messages import Multipliers, Setpoint, ZoneMeasurement
+from bess_msgs_py.messages import BusVoltage, Multipliers, PeriodSummary, Setpoint, ZoneMeasurement
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.rounds import CaseComplete, ClockTick, PeriodClosed, Rejected, Send
 from grid_sim_node.scenario import static_injections
@@ -311,3 +311,25 @@ def test_a_zone_that_lost_its_plant_skips_a_backlog_and_follows_the_newest_measu
     assert zone.period == 6 and not zone.plant_lost and zone.waiting == 3
     assert [a.message.period for a in followed if isinstance(a, Send)] == [6]
     assert zone.stats["skipped_rounds"] == 2 and zone.rejected == 0
+
+
+def test_real_time_a_period_closes_when_its_time_is_up_with_the_last_round_applied(cfg):
+    """real_time_factor F: a period lasts period_s / F of the steady clock; the rounds iterate until then and
+    the period closes on time, not converged, with what the last round applied; the summary says so."""
+    runner = _runner(cfg, n_periods=None)
+    plant = runner.round
+    plant.settings = dataclasses.replace(plant.settings, period_budget_s=cfg.control.period_s / 6000.0)  # 10 ms
+    pending = list(plant.begin_period(0.0))
+    rounds = 0
+    while pending and rounds < 40:  # 40 rounds (of 117 to converge), all within the first 5 ms
+        action = pending.pop(0)
+        if isinstance(action, Send):
+            pending += runner.deliver(action, 0.005)
+            rounds += isinstance(action.message, BusVoltage)
+    assert plant.open and plant.on_tick(0.009) == []  # time not up yet
+    closing = plant.on_tick(0.0101)
+    (closed,) = [a for a in closing if isinstance(a, PeriodClosed)]
+    (summary,) = [a.message for a in closing if isinstance(a, Send) and isinstance(a.message, PeriodSummary)]
+    assert not closed.converged and not summary.converged and closed.iterations == plant.total_iterations >= 30
+    assert closed.bess_mode == tuple([0] * len(cfg.bess.nodes))  # optimised, only not to the end
+    assert PeriodSummary.from_msg(summary.to_cdr(), "t").converged is False

@@ -398,12 +398,12 @@ def _child(cmd: list[str], env: dict[str, str], name: str) -> dict[str, object]:
 def main(argv: list[str] | None = None) -> int:
     """One scenario, in this process: ``python -m bess_dist_ctrl.ros.campaign NAME`` (the campaign's child)."""
     ap = argparse.ArgumentParser(prog="python -m bess_dist_ctrl.ros.campaign", description=__doc__.splitlines()[0])
-    ap.add_argument("scenario", choices=sorted(scenarios()))
-    ap.add_argument("--periods", type=int, default=30)
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("scenario", choices=sorted(scenarios()), help="the scenario to run")
+    ap.add_argument("--periods", type=int, default=20, help="periods of the stretch from 11:30 (default 20)")
+    ap.add_argument("--seed", type=int, default=1, help="seed of the fault schedule (default 1)")
     ap.add_argument("--work", required=True, help="directory for the bag")
-    ap.add_argument("--config", default=str(DEFAULT_SYSTEM_FILE))
-    ap.add_argument("--controller-netns", default="")
+    ap.add_argument("--config", default=str(DEFAULT_SYSTEM_FILE), help="the system file (default config/system.yaml)")
+    ap.add_argument("--controller-netns", default="", help="network namespace the controllers run in (partition)")
     ap.add_argument("--link", default="", help="the interface partition_heal takes down and up")
     args = ap.parse_args(argv)
     cfg = load_system(args.config)
