@@ -24,6 +24,7 @@ from bess_dist_ctrl.control.inprocess import (
 )
 from bess_dist_ctrl.control.problem import period_problem
 from bess_dist_ctrl.control.rounds import DualBounds, zone_period_data
+from bess_dist_ctrl.studies.study import day_study, static_study
 from grid_sim_node.choices import DAY
 from grid_sim_node.config import BessSpec, ConfigError, SystemConfig
 from grid_sim_node.feeder import Feeder, synthetic_buses
@@ -225,3 +226,37 @@ def test_kernel_choice(cfg: SystemConfig, feeder: Feeder) -> None:
     assert isinstance(mode_runner(cfg, feeder, "distributed", "lindistflow", 0.5), ModeRunner)
     with pytest.raises(ConfigError):
         BatchedRunner(cfg, feeder, "centralized", "lindistflow", 0.5)
+
+
+def _close(a: object, b: object, path: str = "") -> None:
+    """Nested JSON summaries equal, numbers to 1e-12 relative (timings excepted)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), path
+        for key in a:
+            if key not in ("seconds", "solve_ms"):
+                _close(a[key], b[key], f"{path}.{key}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float):
+        assert b == pytest.approx(a, rel=1e-12, abs=1e-14), path
+    else:
+        assert a == b, path
+
+
+def test_studies_with_the_batched_kernel(cfg: SystemConfig, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``study --kernel batched`` gives the studies' summaries of the default kernel, and runs the batched one."""
+    periods: list[int] = []
+    run_period = BatchedRunner.run_period
+
+    def counted(self: BatchedRunner, *args: object, **kwargs: object) -> object:
+        periods.append(self.period + 1)
+        return run_period(self, *args, **kwargs)
+
+    monkeypatch.setattr(BatchedRunner, "run_period", counted)
+    _close(static_study(cfg, "lindistflow"), static_study(cfg, "lindistflow", kernel="batched"))
+    assert len(periods) == 2  # distributed and paper_exact
+    _close(day_study(cfg, "lindistflow", progress=False, periods=20),
+           day_study(cfg, "lindistflow", progress=False, periods=20, kernel="batched"))
+    assert len(periods) == 2 + 20

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from bess_dist_ctrl.control.inprocess import DayRun, PeriodOutcome, run_day, run_static
+from bess_dist_ctrl.control.inprocess import AGENTS, KERNELS, DayRun, PeriodOutcome, run_day, run_static
 from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE, PAPER_EXACT, PLANT_MODELS
 from grid_sim_node.config import ConfigError, SystemConfig, load_system, stressed_variant
 from grid_sim_node.feeder import Feeder
@@ -55,10 +55,10 @@ def _distflow_loss(cfg: SystemConfig, feeder: Feeder, outcome: PeriodOutcome) ->
     return distflow(feeder, p, q, cfg.source_voltage_pu).loss_physical_pu
 
 
-def static_study(cfg: SystemConfig, plant_model: str, out: Path | None = None) -> dict[str, Any]:
-    """Run the four static scenarios and return the JSON-ready summary."""
+def static_study(cfg: SystemConfig, plant_model: str, out: Path | None = None, kernel: str = AGENTS) -> dict[str, Any]:
+    """Run the four static scenarios and return the JSON-ready summary (``kernel``: inprocess.mode_runner)."""
     feeder = Feeder(cfg.buses)
-    outcomes = {name: run_static(cfg, mode, plant_model) for name, mode in STATIC_MODES.items()}
+    outcomes = {name: run_static(cfg, mode, plant_model, kernel=kernel) for name, mode in STATIC_MODES.items()}
     central = outcomes["centralized"]
     summary: dict[str, Any] = {"case": "static", "plant": plant_model}
     for name, o in outcomes.items():
@@ -120,9 +120,10 @@ def _day_entry(cfg: SystemConfig, run: DayRun) -> dict[str, Any]:
 
 
 def day_study(cfg: SystemConfig, plant_model: str, out: Path | None = None, progress: bool = True,
-              periods: int | None = None) -> dict[str, Any]:
-    """Run the 24-hour case (or its first ``periods``) for the three modes and return the JSON-ready summary."""
-    runs = {name: run_day(cfg, mode, plant_model, progress=progress, periods=periods)
+              periods: int | None = None, kernel: str = AGENTS) -> dict[str, Any]:
+    """Run the 24-hour case (or its first ``periods``) for the three modes and return the JSON-ready summary
+    (``kernel``: inprocess.mode_runner)."""
+    runs = {name: run_day(cfg, mode, plant_model, progress=progress, periods=periods, kernel=kernel)
             for name, mode in DAY_MODES.items()}
     summary: dict[str, Any] = {"case": "day", "plant": plant_model, "periods": len(runs["no_bess"].v_max_pu)}
     for name, run in runs.items():
@@ -168,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="directory for CSV time series")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--periods", type=int, default=None, help="day: only the first N control periods")
+    parser.add_argument("--kernel", choices=KERNELS, default=AGENTS,
+                        help="batched: the zone agents stepped together over flat arrays (same results to rounding)")
     args = parser.parse_args(argv)
     try:
         cfg = load_system(args.config) if args.config else load_system()
@@ -177,9 +180,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.variant == "stressed":
         cfg = stressed_variant(cfg)
     if args.case == "static":
-        summary = static_study(cfg, args.plant, args.out)
+        summary = static_study(cfg, args.plant, args.out, kernel=args.kernel)
     else:
-        summary = day_study(cfg, args.plant, args.out, progress=not args.quiet, periods=args.periods)
+        summary = day_study(cfg, args.plant, args.out, progress=not args.quiet, periods=args.periods,
+                            kernel=args.kernel)
     summary["variant"] = args.variant
     print(json.dumps(summary))
     return 0
