@@ -7,14 +7,15 @@ with adaptive restart per zone, the divergence back-off per zone). The per-agent
 and what the ROS nodes run; a test checks the iterates equal to it to 1e-12.
 
 Flat layout: the zones' nodes are concatenated in zone order (``N`` entries, zone ``z`` at
-``offsets[z]:offsets[z + 1]``); the multipliers are six blocks of ``N`` (theta upper, theta lower, nu
-upper, nu lower, rho upper, rho lower) and two of ``Z`` (kappa upper, lower), so zone ``z``'s
-per-agent buffer is the concatenation of its slice of every block. Because the zones partition the
-nodes, the neighbours' boundary multipliers a zone receives are simply the flat entries of the
-remote nodes, and the minimiser of all zones is one product with the feeder's tree Laplacian in
-flat numbering. Small feeders use dense operators (a 36-node matrix-vector product costs less than
-the call overhead of a sparse one); above ``dense_below`` nodes they are sparse, so the cost per
-iteration stays linear in the feeder size.
+``offsets[z]:offsets[z + 1]``); the multipliers are four blocks of ``N`` (theta upper, theta lower,
+nu upper, rho upper) and four of ``Z`` (nu lower, rho lower at the BESS: at every other node the
+per-agent lower multipliers of P and Q have neither a gradient nor a value, so they are not kept;
+kappa upper, lower). :meth:`BatchedZones.zone_multipliers` gives a zone's per-agent buffer. Because
+the zones partition the nodes, the neighbours' boundary multipliers a zone receives are simply the
+flat entries of the remote nodes, and the minimiser of all zones is one product with the feeder's
+tree Laplacian in flat numbering. Small feeders use dense operators (a 36-node matrix-vector
+product costs less than the call overhead of a sparse one); above ``dense_below`` nodes they are
+sparse, so the cost per iteration stays linear in the feeder size.
 
 :class:`BatchedRunner` drives the zones and the plant of one zone mode (``distributed`` or
 ``paper_exact``) period by period as the round machines do in a loss-free run, with the interface of
@@ -144,23 +145,25 @@ class BatchedZones:
         at_bess = lap_r @ sp.csr_matrix((np.ones(z_count), (self.bess, np.arange(z_count))), shape=(n, z_count))
         h = self.period_h
         none_n, none_z = sp.csr_matrix((n, n)), sp.csr_matrix((n, z_count))
-        m_p = sp.hstack([eye, -eye, lap_r, -lap_r, none_n, none_n, -h * at_bess, h * at_bess]) / self.c
-        m_q = sp.hstack([eye, -eye, none_n, none_n, lap_x, -lap_x, none_z, none_z])
+        at_bess_x = lap_x @ sp.csr_matrix((np.ones(z_count), (self.bess, np.arange(z_count))), shape=(n, z_count))
+        # columns: theta upper, theta lower, nu upper, rho upper (N each); nu lower, rho lower, kappa upper, lower (Z)
+        m_p = sp.hstack([eye, -eye, lap_r, none_n, -at_bess, none_z, -h * at_bess, h * at_bess]) / self.c
+        m_q = sp.hstack([eye, -eye, none_n, lap_x, none_z, -at_bess_x, none_z, none_z])
         m_all = sp.vstack([m_p, m_q]).tocsr()
         self._minimiser = m_all.toarray() if dense else m_all
         self._build_steps(models, dense)
         # the dual box (rounds.DualBounds, as ZoneRound sets it on its agent; none by default, as ZoneAgent)
         bounds = bounds or DualBounds()
-        self.lower_bound = np.zeros(6 * n + 2 * z_count)
+        size_y = 4 * n + 4 * z_count
+        self.lower_bound = np.zeros(size_y)
         self.lower_bound[2 * n + self.free] = -bounds.nu
-        self.lower_bound[4 * n + self.free] = -bounds.rho
-        self.upper_bound = np.r_[np.full(2 * n, bounds.theta), np.full(2 * n, bounds.nu), np.full(2 * n, bounds.rho),
+        self.lower_bound[3 * n + self.free] = -bounds.rho
+        self.upper_bound = np.r_[np.full(2 * n, bounds.theta), np.full(n, bounds.nu), np.full(n, bounds.rho),
+                                 np.full(z_count, bounds.nu), np.full(z_count, bounds.rho),
                                  np.full(2 * z_count, bounds.kappa)]
         # each multiplier's zone (for the per-zone momentum coefficient), and the per-zone sum of a product
-        self._zone_of_y = np.r_[np.tile(self.zone_of, 6), np.arange(z_count), np.arange(z_count)]
-        size_y = 6 * n + 2 * z_count
+        self._zone_of_y = np.r_[np.tile(self.zone_of, 4), np.tile(np.arange(z_count), 4)]
         self._zone_sum = _rect(self._zone_of_y, np.arange(size_y), np.ones(size_y), (z_count, size_y), dense)
-        self._lower_rows = np.r_[3 * n + self.bess, 5 * n + self.bess]  # the BESS's P and Q lower-bound multipliers
         self.y = np.zeros(size_y)
         self._grad = np.zeros(size_y)
         self._step = np.zeros(size_y)
@@ -178,8 +181,9 @@ class BatchedZones:
         n, h, c, r = self.n, self.period_h, self.c, self.rule
         self._block = None
         if r.mode == PAPER_EXACT:
-            self.diag_steps = np.r_[np.full(2 * n, r.paper_theta), np.full(2 * n, r.paper_eta),
-                                    np.full(2 * n, r.paper_mu), np.full(2 * self.z, r.paper_kappa)]
+            z = self.z
+            self.diag_steps = np.r_[np.full(2 * n, r.paper_theta), np.full(n, r.paper_eta), np.full(n, r.paper_mu),
+                                    np.full(z, r.paper_eta), np.full(z, r.paper_mu), np.full(2 * z, r.paper_kappa)]
             return
         s = r.scale
         theta, nu, rho, kappa = [], [], [], []
@@ -201,7 +205,7 @@ class BatchedZones:
                 b_nu.append(inv_r.ravel())
                 b_rho.append(inv_x.ravel())
         th, nu_a, rho_a, ka = np.concatenate(theta), np.concatenate(nu), np.concatenate(rho), np.array(kappa)
-        self.diag_steps = np.r_[th, th, nu_a, nu_a, rho_a, rho_a, ka, ka]
+        self.diag_steps = np.r_[th, th, nu_a, rho_a, nu_a[self.bess], rho_a[self.bess], ka, ka]
         if b_rows:
             # zone blocks on the free nodes' nu upper and rho upper multipliers, stacked: positions in ``_block_rows``
             pos = np.full(n, -1, dtype=np.int64)
@@ -210,7 +214,7 @@ class BatchedZones:
             rows, cols = pos[np.concatenate(b_rows)], pos[np.concatenate(b_cols)]
             self._block = _operator(np.r_[rows, nf + rows], np.r_[cols, nf + cols],
                                     np.r_[np.concatenate(b_nu), np.concatenate(b_rho)], 2 * nf, dense)
-            self._block_rows = np.r_[2 * n + self.free, 4 * n + self.free]
+            self._block_rows = np.r_[2 * n + self.free, 3 * n + self.free]
             self._block_zone = np.r_[self.zone_of[self.free], self.zone_of[self.free]]
 
     def reset(self) -> None:
@@ -243,16 +247,15 @@ class BatchedZones:
         self.p_lower, self.p_upper = power_bounds(self.p_max, self.energy, self.energy_min, self.energy_max, h)
         self._sp_lower = np.vstack([self.p_lower, -self.q_max])  # ZoneAgent.limit: the P range, |Q| <= Q_max
         self._sp_upper = np.vstack([self.p_upper, self.q_max])
-        self._grad[3 * n:4 * n] = 0.0
-        self._grad[5 * n:6 * n] = 0.0
 
     def effective(self) -> np.ndarray:
         """(3, N): ``theta``, ``nu - dT kappa`` and ``rho`` at every flat node (the last two: what the neighbour
         packets carry)."""
         n, z, y = self.n, self.z, self.y
-        pairs = y[:6 * n].reshape(3, 2, n)
-        out = pairs[:, 0] - pairs[:, 1]
-        out[1, self.bess] -= self.period_h * (y[6 * n:6 * n + z] - y[6 * n + z:])
+        out = np.vstack([y[:n] - y[n:2 * n], y[2 * n:3 * n], y[3 * n:4 * n]])
+        lower = y[4 * n:4 * n + 2 * z].reshape(2, z)
+        out[1, self.bess] -= lower[0] + self.period_h * (y[4 * n + 2 * z:4 * n + 3 * z] - y[4 * n + 3 * z:])
+        out[2, self.bess] -= lower[1]
         return out
 
     def compute_setpoints(self) -> tuple[np.ndarray, np.ndarray]:
@@ -276,11 +279,11 @@ class BatchedZones:
         g = self._grad
         np.subtract(v, self.v_upper, out=g[:n])
         np.subtract(self.v_lower, v, out=g[n:2 * n])
-        np.subtract(pq, self._pq_hi, out=g[2 * n:6 * n].reshape(2, 2, n)[:, 0])
-        g[self._lower_rows] = (self._neg_pq_max - pq_b).ravel()
+        np.subtract(pq, self._pq_hi, out=g[2 * n:4 * n].reshape(2, n))
+        np.subtract(self._neg_pq_max, pq_b, out=g[4 * n:4 * n + 2 * z].reshape(2, z))
         energy_next = self.energy - h * pq_b[0]
-        np.subtract(energy_next, self.energy_max, out=g[6 * n:6 * n + z])
-        np.subtract(self.energy_min, energy_next, out=g[6 * n + z:])
+        np.subtract(energy_next, self.energy_max, out=g[4 * n + 2 * z:4 * n + 3 * z])
+        np.subtract(self.energy_min, energy_next, out=g[4 * n + 3 * z:])
         step = np.multiply(self.diag_steps, g, out=self._step)
         factor = self._step_factor
         if self._backed_off:
@@ -306,8 +309,8 @@ class BatchedZones:
                 if self._since_bound >= len(_NESTEROV_COEF):
                     _extend_nesterov(self._since_bound)
             coef = _NESTEROV_COEF[since]
-            ahead[:6 * n].reshape(6, n)[...] *= np.repeat(coef, self._sizes)  # per zone, on every block
-            ahead[6 * n:].reshape(2, z)[...] *= coef
+            ahead[:4 * n].reshape(4, n)[...] *= np.repeat(coef, self._sizes)  # per zone, on every block
+            ahead[4 * n:].reshape(4, z)[...] *= coef
             y_next = np.add(y_new, ahead, out=ahead)
             np.maximum(y_next, self.lower_bound, out=y_next)
             np.minimum(y_next, self.upper_bound, out=y_next)
@@ -323,7 +326,7 @@ class BatchedZones:
         abs_pq = np.abs(pq)
         node = np.maximum(np.maximum(g[:n], g[n:2 * n]), np.maximum(abs_pq[0], abs_pq[1]) + self._free_floor)
         units = np.abs(pq_b) - self._pq_max
-        energy = g[6 * n:].reshape(2, z) / h
+        energy = g[4 * n + 2 * z:].reshape(2, z) / h
         residual = np.maximum(np.maximum(np.maximum.reduceat(node, self._starts), np.maximum(units[0], units[1])),
                               np.maximum(np.maximum(energy[0], energy[1]), 0.0))
         if self._watch and np.maximum.reduce(residual) > self.rule.divergence_residual_pu:
@@ -344,10 +347,13 @@ class BatchedZones:
     # --- views for tests and reports -----------------------------------------------------------------
     def zone_multipliers(self, zone: int) -> np.ndarray:
         """Zone ``zone``'s multipliers in the per-agent layout (``ZoneAgent.y.data``)."""
-        n, z = self.n, self.z
+        n, z, y = self.n, self.z, self.y
         a, b = self.offsets[zone], self.offsets[zone + 1]
-        blocks = [self.y[k * n + a:k * n + b] for k in range(6)]
-        return np.r_[np.concatenate(blocks), self.y[6 * n + zone], self.y[6 * n + z + zone]]
+        nu_lower, rho_lower = np.zeros(b - a), np.zeros(b - a)
+        nu_lower[self.bess[zone] - a] = y[4 * n + zone]
+        rho_lower[self.bess[zone] - a] = y[4 * n + z + zone]
+        return np.r_[y[a:b], y[n + a:n + b], y[2 * n + a:2 * n + b], nu_lower, y[3 * n + a:3 * n + b], rho_lower,
+                     y[4 * n + 2 * z + zone], y[4 * n + 3 * z + zone]]
 
     def minimiser(self) -> np.ndarray:
         """(2, N): the last Lagrangian minimiser (P, Q) at every flat node."""
