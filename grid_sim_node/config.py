@@ -365,6 +365,53 @@ def _check_zones(raw: Any, file: Path, parent: np.ndarray, bess_nodes: tuple[int
     return zones
 
 
+# The numbers an operator may retune while a feeder runs (node parameters of the same name; NaN = as in the
+# system file): parameter name -> (field of system.yaml it overrides, how it is checked there)
+LIVE_PARAMETERS: dict[str, tuple[str, dict[str, Any]]] = {
+    "v_lower_pu": ("voltage_limits_pu.lower", {"positive": True}),
+    "v_upper_pu": ("voltage_limits_pu.upper", {"positive": True}),
+    "soc_weight_k": ("cost.soc_weight_k", {"low": 0.0}),
+    "stop_voltage_change_pu": ("control.stop_voltage_change_pu", {"positive": True}),
+    "stop_primal_residual_pu": ("control.stop_primal_residual_pu", {"positive": True}),
+    "max_iterations": ("control.max_iterations", {"low": 1, "high": 100000}),
+}
+
+
+def retuned(cfg: SystemConfig, changes: Mapping[str, object]) -> SystemConfig:
+    """``cfg`` with the live parameters in ``changes`` (names of :data:`LIVE_PARAMETERS`) replaced, each
+    checked by the same rule as in the system file; ConfigError naming the parameter and the field if not."""
+    values: dict[str, float] = {}
+    for name, value in changes.items():
+        if name not in LIVE_PARAMETERS:
+            raise ConfigError(f"parameter {name}", name, f"expected one of {sorted(LIVE_PARAMETERS)}")
+        path, rule = LIVE_PARAMETERS[name]
+        tree: dict[str, Any] = {}
+        node = tree
+        *parents, leaf = path.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+        values[name] = _number(tree, path, Path(f"parameter {name}"), **rule)
+    if "max_iterations" in values and values["max_iterations"] != int(values["max_iterations"]):
+        raise ConfigError("parameter max_iterations", "control.max_iterations", "expected an integer")
+    lower, upper = values.get("v_lower_pu", cfg.v_lower_pu), values.get("v_upper_pu", cfg.v_upper_pu)
+    if lower >= upper:
+        raise ConfigError("parameter v_lower_pu/v_upper_pu", "voltage_limits_pu",
+                          f"expected lower < upper, got {lower} and {upper}")
+    control = cfg.control
+    for name in ("stop_voltage_change_pu", "stop_primal_residual_pu", "max_iterations"):
+        if name in values:
+            control = replace(control, **{name: int(values[name]) if name == "max_iterations" else values[name]})
+    return replace(cfg, v_lower_pu=lower, v_upper_pu=upper,
+                   soc_weight_k=values.get("soc_weight_k", cfg.soc_weight_k), control=control)
+
+
+def _live(tree: Mapping[str, Any], name: str, file: Path) -> float:
+    """A live-tunable field read from the system file, by the rule of :data:`LIVE_PARAMETERS`."""
+    path, rule = LIVE_PARAMETERS[name]
+    return _number(tree, path, file, **rule)
+
+
 def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
     """Load ``system.yaml`` and every file it names; raise :class:`ConfigError` on bad input."""
     file = Path(file)
@@ -381,8 +428,8 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
     to_pu = 1.0 / base_mva
     buses = BusTable(buses.ieee_bus, buses.parent, buses.r_pu, buses.x_pu,
                      buses.p_load_peak_pu * to_pu, buses.q_load_peak_pu * to_pu)
-    v_lower = _number(tree, "voltage_limits_pu.lower", file, positive=True)
-    v_upper = _number(tree, "voltage_limits_pu.upper", file, positive=True)
+    v_lower = _live(tree, "v_lower_pu", file)
+    v_upper = _live(tree, "v_upper_pu", file)
     if v_lower >= v_upper:
         raise ConfigError(file, "voltage_limits_pu", "expected lower < upper")
     bess_nodes = _node_list(tree, "bess.nodes", file, n)
@@ -409,9 +456,9 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
     c = "control."
     control = ControlSettings(
         period_s=_check_period(_number(tree, c + "period_s", file, positive=True), file),
-        stop_voltage_change_pu=_number(tree, c + "stop_voltage_change_pu", file, positive=True),
-        stop_primal_residual_pu=_number(tree, c + "stop_primal_residual_pu", file, positive=True),
-        max_iterations=int(_number(tree, c + "max_iterations", file, low=1, high=100000)),
+        stop_voltage_change_pu=_live(tree, "stop_voltage_change_pu", file),
+        stop_primal_residual_pu=_live(tree, "stop_primal_residual_pu", file),
+        max_iterations=int(_live(tree, "max_iterations", file)),
         step_scale=_number(tree, c + "step_scale", file, positive=True),
         momentum_across_periods=_flag(tree, c + "momentum_across_periods", file),
         paper_step_theta=_number(tree, c + "paper_step_theta", file, positive=True),
@@ -439,7 +486,7 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
         pv_rating_pu=_number(tree, "pv.rating_mw", file, low=0.0) * to_pu,
         bess=bess,
         zones=_check_zones(_get(tree, "zones", file), file, buses.parent, bess_nodes),
-        soc_weight_k=_number(tree, "cost.soc_weight_k", file, low=0.0),
+        soc_weight_k=_live(tree, "soc_weight_k", file),
         control=control,
         pv_fraction=resample_profile(pv_fraction, control.period_s),
         load_fraction=resample_profile(load_fraction, control.period_s),
@@ -453,3 +500,4 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
 def stressed_variant(cfg: SystemConfig) -> SystemConfig:
     """The stressed variant of ``cfg``: every PV at ``cases.stressed.pv_scale`` times its rating (issue 11)."""
     return replace(cfg, pv_rating_pu=cfg.pv_rating_pu * cfg.stressed_pv_scale)
+

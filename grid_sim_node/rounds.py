@@ -183,6 +183,8 @@ class PlantRound:
         self._opening: list[Send] = []  # the messages that opened the current round (repeated while it is late)
         self._repeats = 0  # repeats of the current round's opening so far
         self.resent_rounds = 0  # rounds of the case whose opening went out more than once
+        self._retuned: PlantRoundSettings | None = None  # settings an operator changed, from the next period
+        self.retuned_at: int | None = None  # the period the last change took effect in
         self.duplicates = 0  # setpoints that arrived again, identical: ignored (not rejections)
         self.late = 0  # setpoints of a round that had moved on when they arrived: ignored (not rejections)
         self._voltage = np.ones(settings.n_nodes)  # the last measured node voltages (fallback's input)
@@ -194,6 +196,8 @@ class PlantRound:
         if self.open or self.done:
             raise ProtocolError("begin_period while a period is under way or after the case is complete")
         t = self.period + 1
+        if self._retuned is not None:  # an operator's change takes effect at a period boundary
+            self.settings, self._retuned, self.retuned_at = self._retuned, None, t
         self.period, self.open, self._last = t, True, None
         self.period_opened_s = now_s
         self.fallback -= self._rejoining  # controllers that spoke since the last round: awaited from the start
@@ -222,6 +226,12 @@ class PlantRound:
         else:
             actions += self._close(0, zeros, zeros, self.plant.measure(zeros, zeros), converged=True)
         return actions
+
+    def retune(self, settings: PlantRoundSettings) -> None:
+        """Use ``settings`` (voltage band, stop rule, deadlines changed live) from the next period on."""
+        if settings.mode != self.settings.mode or settings.bess_nodes != self.settings.bess_nodes:
+            raise ProtocolError("retune: the mode and the BESS of a running feeder cannot change")
+        self._retuned = settings
 
     def on_setpoint(self, bess_node: int, sp: Setpoint, now_s: float = 0.0) -> list[Action]:
         """A setpoint for ``bess_node`` arrived (already decoded and validated as a message)."""

@@ -95,6 +95,26 @@ class Probe:
         self.node.destroy_client(client)
         return bool(fut.result().success)
 
+    def set_parameters(self, name: str, values: dict[str, float], timeout_s: float = 30.0) -> tuple[bool, str]:
+        """Call ``<name>/set_parameters_atomically`` (the standard parameter service) with double values;
+        return (successful, reason)."""
+        import time
+
+        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+        from rcl_interfaces.srv import SetParametersAtomically
+
+        client = self.node.create_client(SetParametersAtomically, f"{name}/set_parameters_atomically")
+        assert client.wait_for_service(timeout_sec=timeout_s), f"{name} never offered set_parameters_atomically"
+        params = [Parameter(name=k, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(v)))
+                  for k, v in values.items()]
+        fut = client.call_async(SetParametersAtomically.Request(parameters=params))
+        end = time.monotonic() + timeout_s
+        while not fut.done() and time.monotonic() < end:
+            self.spin()
+        assert fut.done(), f"{name}: no answer to set_parameters"
+        self.node.destroy_client(client)
+        return bool(fut.result().result.successful), str(fut.result().result.reason)
+
     def close(self) -> None:
         import rclpy
 

@@ -333,3 +333,24 @@ def test_real_time_a_period_closes_when_its_time_is_up_with_the_last_round_appli
     assert not closed.converged and not summary.converged and closed.iterations == plant.total_iterations >= 30
     assert closed.bess_mode == tuple([0] * len(cfg.bess.nodes))  # optimised, only not to the end
     assert PeriodSummary.from_msg(summary.to_cdr(), "t").converged is False
+
+
+def test_a_live_change_takes_effect_at_the_next_period_in_every_machine(cfg):
+    from bess_dist_ctrl.control.dual_ascent import ZoneLimits
+    from grid_sim_node.config import retuned
+
+    runner = _runner(cfg, n_periods=None)
+    plant, zone = runner.round, _zone(runner, 9)
+    new = retuned(cfg, {"v_upper_pu": 1.04, "max_iterations": 50})
+    plant.begin_period(0.0)
+    plant.retune(dataclasses.replace(plant.settings, v_upper_pu=new.v_upper_pu, stop=new.control.stop_rule))
+    zone.retune(ZoneLimits.from_config(zone.model, new), new.control.stop_rule, 1.0, 10.0)
+    assert plant.settings.v_upper_pu == cfg.v_upper_pu and zone.limits.v_upper == cfg.v_upper_pu  # not mid-period
+    plant.open = False  # the period ends
+    m = next(a.message for a in plant.begin_period(1.0)
+             if isinstance(a, Send) and a.topic == topics.zone_measurement(9))
+    assert plant.settings.v_upper_pu == 1.04 and plant.settings.stop.max_iterations == 50 and plant.retuned_at == 1
+    zone.on_measurement(m, 1.0)
+    assert zone.limits.v_upper == 1.04 and zone.data.v_upper == 1.04 and zone.retuned_at == 1
+    with pytest.raises(ProtocolError):
+        plant.retune(dataclasses.replace(plant.settings, mode="centralized"))

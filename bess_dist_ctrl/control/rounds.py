@@ -188,6 +188,8 @@ class ZoneRound:
         self.plant_lost = False
         self._answer: list[Send] = []  # what this zone sent for the measurement it answered last
         self._catch_up: tuple[float, ZoneMeasurement] | None = None  # (until, newest measurement) after a loss
+        self._retuned: dict[str, object] = {}  # fields an operator changed, applied when the next period begins
+        self.retuned_at: int | None = None  # the period the last change took effect in
 
     # --- lifecycle events --------------------------------------------------------------------------
     def activate(self) -> list:
@@ -340,7 +342,16 @@ class ZoneRound:
             self._catch_up = (self._catch_up[0], m)
         return []
 
+    def retune(self, limits: ZoneLimits, stop: StopRule, neighbour_timeout_s: float, plant_timeout_s: float) -> None:
+        """Use these (voltage band, SoC weight, stop rule, timeouts changed live) from the next period on."""
+        self._retuned = {"limits": limits, "stop": stop, "neighbour_timeout_s": neighbour_timeout_s,
+                         "plant_timeout_s": plant_timeout_s}
+
     def _begin_period(self, m: ZoneMeasurement) -> None:
+        if self._retuned:  # an operator's change takes effect at a period boundary
+            for name, value in self._retuned.items():
+                setattr(self, name, value)
+            self._retuned, self.retuned_at = {}, m.period
         self.data = self.limits.period_data(m.p_base_pu, m.q_base_pu, m.energy_puh)
         self.agent.begin_period(self.data)
         self.period = m.period
@@ -399,11 +410,18 @@ class CentralRound:
         self._heard_plant_s: float | None = None
         self._answer: list = []  # the setpoints sent for the last period solved
         self.repeats_answered = 0
+        self.feeder = feeder
+        self._retuned: SystemConfig | None = None  # an operator's change, applied at the next period
+        self.retuned_at: int | None = None
 
     def activate(self) -> list:
         """Answer periods again."""
         self.active = True
         return []
+
+    def retune(self, cfg: SystemConfig) -> None:
+        """Solve with ``cfg`` (voltage band, SoC weight changed live) from the next period on."""
+        self._retuned = cfg
 
     def on_tick(self, now_s: float) -> list:
         """The plant's watchdog: report a plant silent for ``plant_timeout_s`` once, then follow the next
@@ -433,6 +451,10 @@ class CentralRound:
             return list(self._answer)
         if st.period < self.last_period:
             return self._reject(f"stale: period {st.period} already solved")
+        if self._retuned is not None:  # an operator's change takes effect at a period boundary
+            self.cfg, self._retuned, self.retuned_at = self._retuned, None, st.period
+            self.solver = CentralizedSolver(self.feeder, reduced_index(self.cfg.bess.nodes), self.cfg.soc_weight_k,
+                                            self.cfg.control.period_h)
         cfg = self.cfg
         sol = self.solver.solve(period_problem(cfg, st.p_base_pu, st.q_base_pu, st.energy_puh))
         lim = limit_setpoints(cfg.bess, st.energy_puh, sol.p_pu, sol.q_pu, cfg.control.period_h)

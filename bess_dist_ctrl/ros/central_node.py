@@ -20,6 +20,7 @@ from bess_dist_ctrl.control.rounds import CentralReport, CentralRound, PlantLost
 from bess_msgs_py import topics
 from bess_msgs_py.errors import ConfigError, MessageRejected
 from bess_msgs_py.messages import GridState
+from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.ros import timing
 from grid_sim_node.ros.common import (
@@ -28,6 +29,7 @@ from grid_sim_node.ros.common import (
     ROUND_QOS,
     WARN,
     DiagnosticsPublisher,
+    LiveParameters,
     ManagedNode,
     RejectionLog,
     Wire,
@@ -48,10 +50,11 @@ class CentralControllerNode(ManagedNode):
         declare_number(self, "plant_timeout_s", timing.PLANT_TIMEOUT_S,
                        "steady s without grid/state before the plant is reported lost (ERROR)")
         self.round: CentralRound | None = None
+        self.live = LiveParameters(self, {"plant_timeout_s": True}, self._retune)
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
-            cfg = load_config(self)
+            cfg = self.live.resolve(load_config(self))
             plant_timeout_s = seconds_parameter(self, "plant_timeout_s", positive=True)
         except ConfigError as err:
             self.get_logger().error(str(err))
@@ -77,6 +80,12 @@ class CentralControllerNode(ManagedNode):
         self.report_authentication(self.wire, "steer this controller")
         self.valid_nodes, self.valid_bess = set(range(2, cfg.buses.n_nodes + 1)), set(cfg.bess.nodes)
         return TransitionCallbackReturn.SUCCESS
+
+    def _retune(self, cfg: SystemConfig, seconds: dict[str, float]) -> None:
+        """A live change (LiveParameters): the QP uses it from the next period on."""
+        if self.round is not None:
+            self.round.retune(cfg)
+            self.round.plant_timeout_s = seconds["plant_timeout_s"]
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Answer periods once the plant and the recorder are matched on every setpoint topic."""
@@ -108,10 +117,14 @@ class CentralControllerNode(ManagedNode):
                 self.pubs[action.topic].publish(self.wire.encode(action.topic, action.message))
             elif isinstance(action, CentralReport):
                 level = WARN if action.elastic or action.clipped_units or action.rejected_messages else OK
+                retuned = self.round.retuned_at == action.period
+                extra = ({"retuned_at_period": action.period, "v_lower_pu": self.round.cfg.v_lower_pu,
+                          "v_upper_pu": self.round.cfg.v_upper_pu, "soc_weight_k": self.round.cfg.soc_weight_k}
+                         if retuned else {})
                 self.diagnostics.publish(level, "period solved", {
                     "period": action.period, "status": action.status, "elastic": action.elastic,
                     "solve_ms": action.solve_ms, "clipped_units": action.clipped_units,
-                    "rejected_messages": action.rejected_messages})
+                    "rejected_messages": action.rejected_messages, **extra}, force=retuned)
             elif isinstance(action, PlantLost):
                 self.diagnostics.publish(ERROR, "plant lost: no grid/state; nothing sent can be applied fresh",
                                          {"silent_s": round(action.silent_s, 3)})

@@ -32,6 +32,7 @@ from bess_msgs_py import topics
 from bess_msgs_py.errors import ConfigError, MessageRejected
 from bess_msgs_py.messages import Multipliers, ZoneMeasurement
 from grid_sim_node.choices import DISTRIBUTED, ZONE_MODES
+from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.ros import timing
 from grid_sim_node.ros.common import (
@@ -40,6 +41,7 @@ from grid_sim_node.ros.common import (
     ROUND_QOS,
     WARN,
     DiagnosticsPublisher,
+    LiveParameters,
     ManagedNode,
     RejectionLog,
     Wire,
@@ -70,11 +72,12 @@ class ZoneControllerNode(ManagedNode):
                        "steady s a zone collects measurements of a plant heard again after it was lost, then "
                        "follows the newest (a backlog after a partition is skipped)")
         self.round: ZoneRound | None = None
+        self.live = LiveParameters(self, {"neighbour_timeout_s": True, "plant_timeout_s": True}, self._retune)
 
     # --- lifecycle ---------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
-            cfg = load_config(self)
+            cfg = self.live.resolve(load_config(self))
             bess_node = integer_parameter(self, "bess_node")
             if bess_node not in cfg.bess.nodes:
                 raise ConfigError("parameter", "bess_node", f"expected one of {list(cfg.bess.nodes)}, got {bess_node}")
@@ -119,6 +122,12 @@ class ZoneControllerNode(ManagedNode):
         self.get_logger().info(f"configured: BESS {bess_node}, zone nodes {model.node_numbers}, "
                                f"neighbours {self.round.neighbours}, authentication={self.wire.authenticated}")
         return TransitionCallbackReturn.SUCCESS
+
+    def _retune(self, cfg: SystemConfig, seconds: dict[str, float]) -> None:
+        """A live change (LiveParameters): the round machine uses it from the next period on."""
+        if self.round is not None:
+            self.round.retune(ZoneLimits.from_config(self.round.model, cfg), cfg.control.stop_rule,
+                              seconds["neighbour_timeout_s"], seconds["plant_timeout_s"])
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Answer rounds once the plant, the neighbours and the recorder are matched on both topics."""
@@ -193,7 +202,17 @@ class ZoneControllerNode(ManagedNode):
         self.diagnostics.publish(level, "period done", {
             "period": r.period, "converged": r.converged, "max_voltage_change_pu": r.max_voltage_change_pu,
             "primal_residual_pu": r.primal_residual_pu, "rejected_messages": r.rejected_messages,
-            "step_backoffs": self.round.agent.backoffs, **s}, force=force)
+            "step_backoffs": self.round.agent.backoffs, **s, **self._retune_report(r.period)},
+            force=force or self.round.retuned_at == r.period)
+
+    def _retune_report(self, period: int) -> dict[str, object]:
+        """The settings in force, in the report of the period a live change took effect in."""
+        z = self.round
+        if z.retuned_at != period:
+            return {}
+        return {"retuned_at_period": period, "v_lower_pu": z.limits.v_lower, "v_upper_pu": z.limits.v_upper,
+                "soc_weight_k": z.limits.k_weight, "neighbour_timeout_s": z.neighbour_timeout_s,
+                "plant_timeout_s": z.plant_timeout_s}
 
     def close(self) -> None:
         """Last diagnostics on process exit."""

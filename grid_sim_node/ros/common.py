@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -34,8 +34,8 @@ from rclpy.task import Future
 
 from bess_msgs_py import topics
 from bess_msgs_py.auth import Authenticator
-from bess_msgs_py.errors import ConfigError
-from grid_sim_node.config import DEFAULT_SYSTEM_FILE, SystemConfig, load_system
+from bess_msgs_py.errors import ConfigError, ProtocolError
+from grid_sim_node.config import DEFAULT_SYSTEM_FILE, LIVE_PARAMETERS, SystemConfig, load_system, retuned
 from grid_sim_node.ros import timing
 
 # Synchronous rounds: nothing may be lost (reliable; the depth covers many rounds of backlog for the
@@ -111,12 +111,63 @@ def declare_common(node: Node) -> None:
 
 def seconds_parameter(node: Node, name: str, positive: bool = False) -> float:
     """A parameter holding seconds, checked: a finite number >= 0 (> 0 if ``positive``); ConfigError otherwise."""
-    value = node.get_parameter(name).value
+    return checked_seconds(name, node.get_parameter(name).value, positive)
+
+
+def checked_seconds(name: str, value: object, positive: bool = False) -> float:
+    """``value`` of the seconds parameter ``name`` if it is a finite number >= 0 (> 0 if ``positive``)."""
     ok = not isinstance(value, bool) and isinstance(value, int | float) and 0 <= value < math.inf
     if not ok or (positive and value <= 0):
         bound = "> 0" if positive else ">= 0"
         raise ConfigError("parameter", name, f"expected a finite number of seconds {bound}, got {value!r}")
     return float(value)
+
+
+class LiveParameters:
+    """The parameters of a node an operator may change while it runs, through the standard parameter
+    services (``ros2 param set``): the numbers of :data:`grid_sim_node.config.LIVE_PARAMETERS` (NaN, the
+    default, means as in the system file) and the node's own ``seconds`` parameters (name -> must be > 0).
+
+    A change is checked by the same rule as at configure; a bad one is refused with the reason and nothing
+    changes. A good one goes to ``apply(cfg, seconds)``, which hands it to the node's round machine: it takes
+    effect at the next period (the node reports it in diagnostics then, so it is in the bag)."""
+
+    def __init__(self, node: Node, seconds: dict[str, bool],
+                 apply: Callable[[SystemConfig, dict[str, float]], None]) -> None:
+        for name, (path, _) in LIVE_PARAMETERS.items():
+            declare_number(node, name, math.nan, f"live; NaN: as in the system file ({path})")
+        self.node, self.seconds, self.apply = node, seconds, apply
+        self.cfg: SystemConfig | None = None  # set by resolve() at configure; None: changes wait for configure
+        node.add_on_set_parameters_callback(self._on_set)
+
+    def resolve(self, cfg: SystemConfig) -> SystemConfig:
+        """At configure: the system file's config with the parameters given on the command line; ConfigError."""
+        given = {n: v for n in LIVE_PARAMETERS
+                 if not (isinstance(v := self.node.get_parameter(n).value, float) and math.isnan(v))}
+        self.cfg = retuned(cfg, given)
+        return self.cfg
+
+    def current_seconds(self) -> dict[str, float]:
+        return {n: checked_seconds(n, self.node.get_parameter(n).value, pos) for n, pos in self.seconds.items()}
+
+    def _on_set(self, params: list) -> SetParametersResult:
+        if self.cfg is None:  # not configured yet: configure checks everything
+            return SetParametersResult(successful=True)
+        live = {p.name: p.value for p in params if p.name in LIVE_PARAMETERS}
+        secs = {p.name: p.value for p in params if p.name in self.seconds}
+        if not live and not secs:
+            return SetParametersResult(successful=True)
+        try:
+            cfg = retuned(self.cfg, {n: v for n, v in live.items()
+                                     if not (isinstance(v, float) and math.isnan(v))})
+            seconds = {**self.current_seconds(),
+                       **{n: checked_seconds(n, v, self.seconds[n]) for n, v in secs.items()}}
+            self.apply(cfg, seconds)
+        except (ConfigError, ProtocolError) as err:
+            self.node.get_logger().warning(f"parameter change refused: {err}")
+            return SetParametersResult(successful=False, reason=str(err))
+        self.cfg = cfg
+        return SetParametersResult(successful=True)
 
 
 def integer_parameter(node: Node, name: str, low: int = 0) -> int:

@@ -16,6 +16,7 @@ does the same from any state.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 from builtin_interfaces.msg import Time as TimeMsg
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
@@ -28,6 +29,7 @@ from bess_msgs_py.errors import ConfigError, MessageRejected
 from bess_msgs_py.messages import BatteryReading, Setpoint
 from bess_msgs_py.protocol import BESS_MODES, OPTIMISED
 from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE, PLANT_MODELS, PLANT_MODES
+from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.plant import Plant
 from grid_sim_node.ros import timing
@@ -37,6 +39,7 @@ from grid_sim_node.ros.common import (
     ROUND_QOS,
     WARN,
     DiagnosticsPublisher,
+    LiveParameters,
     ManagedNode,
     RejectionLog,
     Wire,
@@ -79,11 +82,12 @@ class GridSimNode(ManagedNode):
                        "steady s after which a late round's opening messages go out again (below round_deadline_s)")
         self.round: PlantRound | None = None
         self.active = False
+        self.live = LiveParameters(self, {"round_deadline_s": True, "resend_after_s": True}, self._retune)
 
     # --- lifecycle ---------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
-            cfg = load_config(self)
+            cfg = self.live.resolve(load_config(self))
             case = choice_parameter(self, "case", CASES)
             mode = choice_parameter(self, "mode", PLANT_MODES)
             model = choice_parameter(self, "plant_model", PLANT_MODELS)
@@ -92,9 +96,7 @@ class GridSimNode(ManagedNode):
             deadline_s = seconds_parameter(self, "round_deadline_s", positive=True)
             resend_s = seconds_parameter(self, "resend_after_s", positive=True)
             factor = seconds_parameter(self, "real_time_factor")  # a finite number >= 0 (not seconds, same check)
-            if resend_s >= deadline_s:
-                raise ConfigError("parameter", "resend_after_s",
-                                  f"expected below round_deadline_s ({deadline_s:g} s), got {resend_s:g}")
+            _check_resend(resend_s, deadline_s)
             # who each tagged packet is for, and whose packets the setpoint topics carry, in this mode
             receivers = ({topics.zone_measurement(b): [topics.zone_node(b)] for b in cfg.bess.nodes}
                          if mode == DISTRIBUTED else {topics.GRID_STATE: [topics.CENTRAL_NODE]}
@@ -144,6 +146,14 @@ class GridSimNode(ManagedNode):
                                f"from period {first} "
                                f"authentication={self.wire.authenticated}")
         return TransitionCallbackReturn.SUCCESS
+
+    def _retune(self, cfg: SystemConfig, seconds: dict[str, float]) -> None:
+        """A live change (LiveParameters): the round machine uses it from the next period on."""
+        _check_resend(seconds["resend_after_s"], seconds["round_deadline_s"])
+        if self.round is not None:
+            self.round.retune(replace(self.round.settings, v_lower_pu=cfg.v_lower_pu, v_upper_pu=cfg.v_upper_pu,
+                                      stop=cfg.control.stop_rule, round_deadline_s=seconds["round_deadline_s"],
+                                      resend_after_s=seconds["resend_after_s"]))
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.active = True
@@ -266,8 +276,18 @@ class GridSimNode(ManagedNode):
             "held_units": list(c.held_units),
             "bess_mode": {b: BESS_MODES[m] for b, m in zip(self.cfg.bess.nodes, c.bess_mode, strict=True)},
             "rejected_by_topic": dict(self.rejections.counts), "authentication": self.wire.authenticated,
-            "resent_rounds": self.round.resent_rounds},
-            force=c.last)
+            "resent_rounds": self.round.resent_rounds, **self._retune_report(c.period)},
+            force=c.last or self.round.retuned_at == c.period)
+
+    def _retune_report(self, period: int) -> dict[str, object]:
+        """The settings in force, in the report of the period a live change took effect in."""
+        if self.round.retuned_at != period:
+            return {}
+        st = self.round.settings
+        return {"retuned_at_period": period, "v_lower_pu": st.v_lower_pu, "v_upper_pu": st.v_upper_pu,
+                "stop_voltage_change_pu": st.stop.voltage_change_pu, "stop_primal_residual_pu":
+                st.stop.primal_residual_pu, "max_iterations": st.stop.max_iterations,
+                "round_deadline_s": st.round_deadline_s, "resend_after_s": st.resend_after_s}
 
     def _case_complete(self, c: CaseComplete) -> None:
         if self._pace_timer is not None:
@@ -276,6 +296,13 @@ class GridSimNode(ManagedNode):
         self.diagnostics.publish(OK, "case complete", {"periods": c.periods, "total_iterations": c.total_iterations,
                                                        "seconds": seconds}, force=True)
         self.get_logger().info(f"case complete: {c.periods} periods in {seconds:.3f} s")
+
+
+def _check_resend(resend_s: float, deadline_s: float) -> None:
+    """ConfigError unless a late round is repeated before its deadline."""
+    if resend_s >= deadline_s:
+        raise ConfigError("parameter", "resend_after_s",
+                          f"expected below round_deadline_s ({deadline_s:g} s), got {resend_s:g}")
 
 
 def _time_msg(stamp_s: float) -> TimeMsg:
