@@ -59,7 +59,8 @@ def test_day_json_from_the_command_line_carries_the_energy_fields(cfg):
 
 def test_stressed_static_study_holds_the_upper_limit(cfg):
     """Item 0 in the studies: without control the stressed noon is far above the band, both controllers hold it."""
-    done = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.study", "static", "--variant", "stressed"],
+    done = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.study", "static", "--variant", "stressed",
+                           "--json"],
                           cwd=ROOT, capture_output=True, text=True, check=True)
     out = json.loads(done.stdout)
     assert out["variant"] == "stressed"

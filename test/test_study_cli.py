@@ -18,6 +18,14 @@ def _run(*args: str) -> dict:
     return json.loads(done.stdout)
 
 
+def test_without_json_the_study_prints_a_line_of_figures_per_mode():
+    done = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.study", "static"], cwd=ROOT, capture_output=True,
+                          text=True, check=True)
+    lines = done.stdout.splitlines()
+    assert any(ln.startswith("centralized: ") and "loss_eq13_pu=" in ln for ln in lines), done.stdout
+    assert not done.stdout.lstrip().startswith("{")
+
+
 def test_static_json_has_every_field_and_the_paper_shape(tmp_path):
     out = _run("static", "--json", "--out", str(tmp_path))
     for name in ("no_control", "centralized", "distributed", "paper_exact"):
@@ -33,8 +41,8 @@ def test_static_json_has_every_field_and_the_paper_shape(tmp_path):
 
 
 def test_static_on_the_nonlinear_plant_reports_its_own_voltages():
-    lin = _run("static")
-    non = _run("static", "--plant", "distflow")
+    lin = _run("static", "--json")
+    non = _run("static", "--json", "--plant", "distflow")
     assert non["plant"] == "distflow"
     assert non["no_control"]["vmax_pu"] != lin["no_control"]["vmax_pu"]
     assert abs(non["no_control"]["loss_distflow_pu"] - lin["no_control"]["loss_distflow_pu"]) < 1e-12

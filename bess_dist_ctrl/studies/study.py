@@ -160,9 +160,11 @@ def _write_day_csv(cfg: SystemConfig, run: DayRun, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bess_dist_ctrl.study", description=__doc__.splitlines()[0])
-    parser.add_argument("case", choices=CASES)
-    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object (the default)")
-    parser.add_argument("--plant", choices=PLANT_MODELS, default="lindistflow")
+    parser.add_argument("case", choices=CASES, help="static (the paper's sec. 5.1) or day (24 h, sec. 5.2)")
+    parser.add_argument("--json", action="store_true",
+                        help="print the summary as one JSON object (default: a line of figures per mode)")
+    parser.add_argument("--plant", choices=PLANT_MODELS, default="lindistflow",
+                        help="the plant's power flow (default lindistflow)")
     parser.add_argument("--variant", choices=VARIANTS, default="config",
                         help="stressed: every PV at cases.stressed.pv_scale times its rating")
     parser.add_argument("--config", type=Path, default=None, help="system.yaml to use (default: config/system.yaml)")
@@ -185,8 +187,21 @@ def main(argv: list[str] | None = None) -> int:
         summary = day_study(cfg, args.plant, args.out, progress=not args.quiet, periods=args.periods,
                             kernel=args.kernel)
     summary["variant"] = args.variant
-    print(json.dumps(summary))
+    print(json.dumps(summary) if args.json else _readable(summary))
     return 0
+
+
+def _readable(summary: dict[str, object]) -> str:
+    """The summary as text: one line per mode (its scalar figures), then the remaining fields."""
+    lines = []
+    for key, value in summary.items():
+        if isinstance(value, dict):
+            figures = " ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in value.items()
+                               if isinstance(v, int | float | str))
+            lines.append(f"{key}: {figures}")
+        else:
+            lines.append(f"{key}: {value}")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
