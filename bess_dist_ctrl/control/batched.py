@@ -50,6 +50,7 @@ if TYPE_CHECKING:
     from bess_dist_ctrl.control.inprocess import PeriodOutcome
 
 DENSE_BELOW = 200  # flat operators of fewer nodes than this are dense (faster than sparse calls at that size)
+_SUM, _MIN, _MAX = np.add.reduce, np.minimum.reduce, np.maximum.reduce  # the ufuncs' reductions: less call overhead
 
 
 _NESTEROV_T = np.ones(1)  # the momentum's t after j steps since a restart: t_0 = 1, t_j+1 = (1 + sqrt(1 + 4 t_j^2)) / 2
@@ -169,6 +170,7 @@ class BatchedZones:
         self._step = np.zeros(size_y)
         self._pq = np.zeros((2, n))
         self._pq_b: np.ndarray | None = None
+        self._per_zone = np.zeros((6, z_count))  # the terms of every zone's primal residual (the last stays 0)
         self.reset()
         self.backoffs = np.zeros(z_count, dtype=np.int64)
         self.begin_period(np.zeros(int(self.nodes.max()) + 1), np.zeros(int(self.nodes.max()) + 1),
@@ -263,7 +265,7 @@ class BatchedZones:
         pq = np.subtract(self._neg_base, (self._minimiser @ self.y).reshape(2, self.n), out=self._pq)
         pq_b = pq[:, self.bess]
         self._pq_b = pq_b
-        if not math.isfinite(pq_b.sum()):  # ZoneAgent.limit: a non-finite command becomes 0 (P: within its range)
+        if not math.isfinite(_SUM(pq_b, axis=None)):  # ZoneAgent.limit: a non-finite command becomes 0
             pq_b = np.where(np.isfinite(pq_b), pq_b, 0.0)
         sp_ = np.minimum(np.maximum(pq_b, self._sp_lower), self._sp_upper)
         return sp_[0], sp_[1]
@@ -325,10 +327,11 @@ class BatchedZones:
         self._v_prev = v
         abs_pq = np.abs(pq)
         node = np.maximum(np.maximum(g[:n], g[n:2 * n]), np.maximum(abs_pq[0], abs_pq[1]) + self._free_floor)
-        units = np.abs(pq_b) - self._pq_max
-        energy = g[4 * n + 2 * z:].reshape(2, z) / h
-        residual = np.maximum(np.maximum(np.maximum.reduceat(node, self._starts), np.maximum(units[0], units[1])),
-                              np.maximum(np.maximum(energy[0], energy[1]), 0.0))
+        per_zone = self._per_zone  # rows: the zone's nodes, |P_b| - P_max, |Q_b| - Q_max, the energy bounds / dT, 0
+        np.maximum.reduceat(node, self._starts, out=per_zone[0])
+        np.subtract(np.abs(pq_b, out=per_zone[1:3]), self._pq_max, out=per_zone[1:3])
+        np.divide(g[4 * n + 2 * z:].reshape(2, z), h, out=per_zone[3:5])
+        residual = np.maximum.reduce(per_zone, axis=0)
         if self._watch and np.maximum.reduce(residual) > self.rule.divergence_residual_pu:
             self._back_off(residual)
         return dv, residual
@@ -389,7 +392,7 @@ class _LinearResponse:
     def voltage(self, p_pu: np.ndarray, q_pu: np.ndarray) -> np.ndarray:
         """The voltages at ``nodes`` with the setpoints applied through the inverter limits, as ``Plant.measure``
         (``battery.limit_setpoints`` with this period's P range; a test checks them equal)."""
-        if not (np.isfinite(p_pu).all() and np.isfinite(q_pu).all()):
+        if not math.isfinite(_SUM(p_pu) + _SUM(q_pu)):  # a NaN or an infinity (or an overflow: the same result)
             plant = self.plant
             applied = limit_setpoints(plant.cfg.bess, plant.energy_puh, p_pu, q_pu, plant.cfg.control.period_h)
             p, q = applied.p_pu, applied.q_pu
@@ -459,7 +462,7 @@ class BatchedRunner:
             else:
                 measurement = plant.measure(p_sp, q_sp)
                 v = measurement.voltage_pu[self._v_index]
-            if not (low <= v.min() and v.max() <= high):  # as ZoneRound rejects such a measurement
+            if not (low <= _MIN(v) and _MAX(v) <= high):  # as ZoneRound rejects such a measurement
                 raise ProtocolError(f"in-process round rejected a message: voltage outside the plausible {low}-{high} "
                                     "p.u.")
             dv, residual = zones.update(v)
@@ -470,7 +473,7 @@ class BatchedRunner:
                                                float(np.where(np.isnan(dv), np.inf, dv).max()),
                                                float(np.where(np.isnan(residual), np.inf, residual).max())))
             # the plant's stop rule: every zone's figures met (StopRule.met); a NaN never meets it
-            converged = bool(dv.max() < stop.voltage_change_pu and residual.max() < stop.primal_residual_pu)
+            converged = bool(_MAX(dv) < stop.voltage_change_pu and _MAX(residual) < stop.primal_residual_pu)
             if converged or k >= stop.max_iterations:
                 break
         if measurement is None or fast:
