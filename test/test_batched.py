@@ -83,13 +83,16 @@ def _lockstep(cfg: SystemConfig, feeder: Feeder, agents: list[ZoneAgent], batche
     return gaps
 
 
-@pytest.mark.parametrize("mode", ["distributed", "paper_exact"])
-def test_iterates_equal_the_agents_over_two_periods(cfg: SystemConfig, feeder: Feeder, mode: str) -> None:
+@pytest.mark.parametrize(("mode", "momentum_kept"), [("distributed", True), ("distributed", False),
+                                                    ("paper_exact", True)])
+def test_iterates_equal_the_agents_over_two_periods(cfg: SystemConfig, feeder: Feeder, mode: str,
+                                                    momentum_kept: bool) -> None:
+    cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, momentum_across_periods=momentum_kept))
     agents, batched = _pair(cfg, feeder, mode)
     plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
     plant.set_operating_point(*static_injections(cfg))
     gaps = _lockstep(cfg, feeder, agents, batched, plant, 150)
-    plant.advance(plant.measure(*batched.compute_setpoints()).applied)  # a second period: warm start, momentum kept
+    plant.advance(plant.measure(*batched.compute_setpoints()).applied)  # a second period: warm start
     plant.set_operating_point(*case_injections(cfg, DAY, 800))
     gaps2 = _lockstep(cfg, feeder, agents, batched, plant, 60)
     assert max(gaps.values()) < TOL and max(gaps2.values()) < TOL, (gaps, gaps2)
