@@ -17,7 +17,6 @@ from bess_msgs_py.messages import PeriodSummary
 
 CONFIGURE, CLEANUP, ACTIVATE = 1, 2, 3
 INACTIVE_SHUTDOWN, UNCONFIGURED_SHUTDOWN = 6, 5
-FINALIZED = 4  # lifecycle_msgs/State.PRIMARY_STATE_FINALIZED
 
 
 def _endpoints(probe: Probe, node: str, own_topics: list[str]) -> tuple[Counter, Counter]:
@@ -27,18 +26,6 @@ def _endpoints(probe: Probe, node: str, own_topics: list[str]) -> tuple[Counter,
         pubs[topic] = sum(1 for e in probe.node.get_publishers_info_by_topic(topic) if e.node_name == node)
         subs[topic] = sum(1 for e in probe.node.get_subscriptions_info_by_topic(topic) if e.node_name == node)
     return pubs, subs
-
-
-def _state(probe: Probe, name: str) -> int:
-    """The primary state id of managed node ``name``."""
-    from lifecycle_msgs.srv import GetState
-
-    client = probe.node.create_client(GetState, f"{name}/get_state")
-    assert client.wait_for_service(timeout_sec=10)
-    fut = client.call_async(GetState.Request())
-    assert _wait_for(probe, fut.done, 10)
-    probe.node.destroy_client(client)
-    return fut.result().current_state.id
 
 
 def _wait_for(probe: Probe, done, timeout_s: float = 20.0) -> bool:
@@ -116,7 +103,7 @@ def test_configure_cleanup_configure_activate_runs_a_case_with_one_endpoint_per_
     assert "rejected" not in errors, errors[-3000:]  # no duplicate subscription saw its own messages twice
 
 
-def test_shutdown_works_from_unconfigured_and_from_inactive(cfg):
+def test_shutdown_works_from_unconfigured_and_from_inactive_and_the_process_then_exits(cfg):
     env = ros_env()
     procs = {name: subprocess.Popen(node_command(CENTRAL_MODULE, name, "", {"expected_recorders": 0,
                                                                             "authentication": "false"},
@@ -131,7 +118,8 @@ def test_shutdown_works_from_unconfigured_and_from_inactive(cfg):
         assert _wait_for(probe, lambda: _endpoints(probe, "central_b", [setpoint])[0][setpoint] == 1)
         assert probe.change_state("/central_b", INACTIVE_SHUTDOWN)
         assert _wait_for(probe, lambda: _endpoints(probe, "central_b", [setpoint])[0][setpoint] == 0)
-        assert _state(probe, "/central_b") == FINALIZED and _state(probe, "/central_a") == FINALIZED
+        # a finalized node has nothing left to do: its process ends by itself, cleanly (no signal needed)
+        assert [procs[n].wait(timeout=15) for n in ("central_a", "central_b")] == [0, 0]
     finally:
         probe.close()
         for proc in procs.values():

@@ -46,7 +46,7 @@ def test_a_narrower_band_set_live_is_refused_when_bad_applied_next_period_when_g
             values = {kv.key: kv.value for kv in st.values}
             if "retuned_at_period" in values:
                 assert float(values["v_upper_pu"]) == NEW_UPPER
-                retuned.setdefault(st.hardware_id, int(values["retuned_at_period"]))
+                retuned.setdefault(st.name.split(":")[0], int(values["retuned_at_period"]))
     assert set(retuned) == {n.lstrip("/") for n in nodes}, retuned  # every node reported when it took effect
     summaries = sorted((PeriodSummary.from_msg(m, "bag") for m in msgs["/grid/period_summary"]),
                        key=lambda s: s.period)

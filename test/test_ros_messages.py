@@ -171,19 +171,25 @@ class _StubNode:
         return "bess_ctrl_9"
 
 
-def test_ok_diagnostics_are_throttled_but_warnings_and_forced_reports_go_out_at_once():
+def test_ok_diagnostics_are_throttled_per_concern_but_warnings_and_forced_reports_go_out_at_once():
     from grid_sim_node.ros.common import OK, WARN, DiagnosticsPublisher, Entities
 
     node = _StubNode(period_s=3600.0)
-    diag = DiagnosticsPublisher(node, Entities(node))
-    assert diag.publish(OK, "period done", {"period": 0})
-    assert not diag.publish(OK, "period done", {"period": 1})
-    assert not diag.publish(OK, "period done", {"period": 2})
-    assert diag.publish(WARN, "missing neighbour multipliers", {"period": 3})
-    assert diag.publish(OK, "period done", {"period": 4}, force=True)
-    assert [m.status[0].message for m in node.sent] == ["period done", "missing neighbour multipliers", "period done"]
+    diag = DiagnosticsPublisher(node, Entities(node), hardware_id="bess_9")
+    assert diag.publish(OK, "rounds", "period done", {"period": 0})
+    assert not diag.publish(OK, "rounds", "period done", {"period": 1})
+    assert not diag.publish(OK, "rounds", "period done", {"period": 2})
+    assert diag.publish(OK, "authentication", "keys loaded", {})  # another concern: its own throttle
+    assert diag.publish(WARN, "neighbours", "missing neighbour multipliers", {"period": 3})
+    assert diag.publish(OK, "rounds", "period done", {"period": 4}, force=True)
+    assert [m.status[0].message for m in node.sent] == ["period done", "keys loaded", "missing neighbour multipliers",
+                                                        "period done"]
+    # named as diagnostic_updater names its tasks, so the aggregator groups them by node and concern
+    assert [m.status[0].name for m in node.sent] == ["bess_ctrl_9: rounds", "bess_ctrl_9: authentication",
+                                                     "bess_ctrl_9: neighbours", "bess_ctrl_9: rounds"]
+    assert {m.status[0].hardware_id for m in node.sent} == {"bess_9"}
     skipped = [{kv.key: kv.value for kv in m.status[0].values}["ok_reports_skipped"] for m in node.sent]
-    assert skipped == ["0", "2", "0"]
+    assert skipped == ["0", "0", "0", "2"]
     stub = _StubNode(period_s=0.0)
     every = DiagnosticsPublisher(stub, Entities(stub))
-    assert all(every.publish(OK, "period done", {"period": t}) for t in range(5))
+    assert all(every.publish(OK, "rounds", "period done", {"period": t}) for t in range(5))

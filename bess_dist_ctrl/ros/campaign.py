@@ -323,7 +323,8 @@ class ScenarioRun:
                     for st in reader.deserialize(raw, conn.msgtype).status:
                         for kv in st.values:
                             if kv.key == "rejected_messages":
-                                last[st.hardware_id] = max(last.get(st.hardware_id, 0), int(kv.value))
+                                node = st.name.split(":")[0]  # statuses are named "<node>: <concern>"
+                                last[node] = max(last.get(node, 0), int(kv.value))
         except (BessError, OSError, ValueError) as err:
             print(f"campaign: {self.name}: bag unreadable: {err}", file=sys.stderr)
             return -1

@@ -121,12 +121,13 @@ class CentralControllerNode(ManagedNode):
                 extra = ({"retuned_at_period": action.period, "v_lower_pu": self.round.cfg.v_lower_pu,
                           "v_upper_pu": self.round.cfg.v_upper_pu, "soc_weight_k": self.round.cfg.soc_weight_k}
                          if retuned else {})
-                self.diagnostics.publish(level, "period solved", {
+                self.diagnostics.publish(level, "rounds", "period solved", {
                     "period": action.period, "status": action.status, "elastic": action.elastic,
                     "solve_ms": action.solve_ms, "clipped_units": action.clipped_units,
                     "rejected_messages": action.rejected_messages, **extra}, force=retuned)
             elif isinstance(action, PlantLost):
-                self.diagnostics.publish(ERROR, "plant lost: no grid/state; nothing sent can be applied fresh",
+                self.diagnostics.publish(ERROR, "plant watchdog",
+                                         "plant lost: no grid/state; nothing sent can be applied fresh",
                                          {"silent_s": round(action.silent_s, 3)})
             elif isinstance(action, Rejected):
                 self.rejections(action.topic, action.reason)

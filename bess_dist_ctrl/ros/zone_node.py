@@ -108,7 +108,7 @@ class ZoneControllerNode(ManagedNode):
             return TransitionCallbackReturn.FAILURE
         self.round.authenticated = self.wire.authenticated
         e = self.entities
-        self.diagnostics = DiagnosticsPublisher(self, e)
+        self.diagnostics = DiagnosticsPublisher(self, e, hardware_id=f"bess_{bess_node}")  # frame_id of its BatteryState
         self.pubs = {t: e.publisher(Float64MultiArray, t, ROUND_QOS)
                      for t in (topics.multipliers(bess_node), topics.setpoint(bess_node))}
         e.subscription(Float64MultiArray, topics.zone_measurement(bess_node), self._on_measurement, ROUND_QOS,
@@ -143,7 +143,7 @@ class ZoneControllerNode(ManagedNode):
         actions = self.round.deactivate(self.get_clock().now().nanoseconds * 1e-9)
         self._run(actions)
         hold = actions[0].message
-        self.diagnostics.publish(WARN, "deactivated: holding safe setpoint",
+        self.diagnostics.publish(WARN, "lifecycle", "deactivated: holding safe setpoint",
                                  {"p_setpoint_pu": hold.p_setpoint_pu, "q_setpoint_pu": hold.q_setpoint_pu})
         return TransitionCallbackReturn.SUCCESS
 
@@ -188,18 +188,19 @@ class ZoneControllerNode(ManagedNode):
             elif isinstance(action, ZonePeriodReport):
                 self._period_diagnostics(action)
             elif isinstance(action, NeighboursMissing):
-                self.diagnostics.publish(WARN, "missing neighbour multipliers; using last known", {
+                self.diagnostics.publish(WARN, "neighbours", "missing neighbour multipliers; using last known", {
                     "period": action.period, "iteration": action.iteration, "missing": list(action.missing)})
             elif isinstance(action, PlantLost):
-                self.diagnostics.publish(ERROR, "plant lost: no measurement; nothing sent can be applied fresh", {
-                    "period": action.period, "silent_s": round(action.silent_s, 3)})
+                self.diagnostics.publish(ERROR, "plant watchdog",
+                                         "plant lost: no measurement; nothing sent can be applied fresh",
+                                         {"period": action.period, "silent_s": round(action.silent_s, 3)})
             elif isinstance(action, Rejected):
                 self.rejections(action.topic, action.reason)
 
     def _period_diagnostics(self, r: ZonePeriodReport, force: bool = False) -> None:
         s = r.stats
         level = OK if r.converged and not s["missing_neighbour_events"] and not s["rejected_this_period"] else WARN
-        self.diagnostics.publish(level, "period done", {
+        self.diagnostics.publish(level, "rounds", "period done", {
             "period": r.period, "converged": r.converged, "max_voltage_change_pu": r.max_voltage_change_pu,
             "primal_residual_pu": r.primal_residual_pu, "rejected_messages": r.rejected_messages,
             "step_backoffs": self.round.agent.backoffs, **s, **self._retune_report(r.period)},

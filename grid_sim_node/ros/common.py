@@ -83,7 +83,8 @@ class ManagedNode(LifecycleNode):
     def report_authentication(self, wire: Wire, exposure: str) -> None:
         """A WARN, once at configure, when this node runs without message authentication."""
         if not wire.authenticated:
-            self.diagnostics.publish(WARN, f"authentication off: any node on the domain can {exposure}",  # type: ignore[attr-defined]
+            self.diagnostics.publish(WARN, "authentication",  # type: ignore[attr-defined]
+                                     f"authentication off: any node on the domain can {exposure}",
                                      {"authentication": False}, force=True)
 
 
@@ -296,12 +297,15 @@ class RejectionLog:
                                         f"counted in diagnostics)")
 
 
-def diagnostic(node: Node, level: int, message: str, values: dict[str, object]) -> DiagnosticArray:
-    """One DiagnosticArray holding one status named after the node."""
+def diagnostic(node: Node, level: int, concern: str, message: str, values: dict[str, object],
+               hardware_id: str = "") -> DiagnosticArray:
+    """One DiagnosticArray holding one status named ``"<node>: <concern>"`` (as diagnostic_updater names its
+    tasks, so the diagnostic aggregator groups them by node and concern); ``hardware_id`` the equipment it
+    is about (the BESS of a zone controller), the node's name by default."""
     arr = DiagnosticArray()
     arr.header.stamp = node.get_clock().now().to_msg()
-    status = DiagnosticStatus(level=bytes([level]), name=node.get_fully_qualified_name(), message=message,
-                              hardware_id=node.get_name())
+    status = DiagnosticStatus(level=bytes([level]), name=f"{node.get_name()}: {concern}", message=message,
+                              hardware_id=hardware_id or node.get_name())
     status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
     arr.status = [status]
     return arr
@@ -313,26 +317,33 @@ ERROR = 2
 
 
 class DiagnosticsPublisher:
-    """``diagnostics`` of one node: an OK report at most every ``diagnostics_period_s`` of wall time
-    (diagnostic_updater's 1 Hz convention; a sim-time minute lasts a few milliseconds here), anything
-    not OK at once. Each report counts the OK reports folded into it (``ok_reports_skipped``)."""
+    """``diagnostics`` of one node, one status per concern (``"<node>: rounds"``, ``"<node>: plant watchdog"``,
+    ...): an OK report of a concern at most every ``diagnostics_period_s`` of wall time (diagnostic_updater's
+    1 Hz convention; a sim-time minute lasts a few milliseconds here), anything not OK at once. Levels mean
+    what ROS means: OK, WARN (degraded, the node carries on: a fallback, a missing neighbour, a rejected
+    packet), ERROR (it cannot do its job: the plant is lost). Each report counts the OK reports of its concern
+    folded into it (``ok_reports_skipped``)."""
 
-    def __init__(self, node: Node, entities: Entities) -> None:
-        self.node = node
+    def __init__(self, node: Node, entities: Entities, hardware_id: str = "") -> None:
+        self.node, self.hardware_id = node, hardware_id
         self.period_s = float(node.get_parameter("diagnostics_period_s").value)  # checked by load_config
         self.pub = entities.publisher(DiagnosticArray, topics.DIAGNOSTICS, DIAGNOSTICS_QOS)
-        self._last = -math.inf
-        self._skipped = 0
+        self._last: dict[str, float] = {}
+        self._skipped: dict[str, int] = {}
 
-    def publish(self, level: int, message: str, values: dict[str, object], force: bool = False) -> bool:
-        """Publish now unless this is an OK report within the period of the last one; True if sent."""
+    def publish(self, level: int, concern: str, message: str, values: dict[str, object],
+                force: bool = False) -> bool:
+        """Publish now unless this is an OK report of ``concern`` within the period of its last one; True if
+        sent."""
         now = time.monotonic()
-        if level == OK and not force and now - self._last < self.period_s:
-            self._skipped += 1
+        if level == OK and not force and now - self._last.get(concern, -math.inf) < self.period_s:
+            self._skipped[concern] = self._skipped.get(concern, 0) + 1
             return False
-        self.pub.publish(diagnostic(self.node, level, message, {**values, "ok_reports_skipped": self._skipped}))
-        self._last = now
-        self._skipped = 0
+        self.pub.publish(diagnostic(self.node, level, concern, message,
+                                    {**values, "ok_reports_skipped": self._skipped.get(concern, 0)},
+                                    self.hardware_id))
+        self._last[concern] = now
+        self._skipped[concern] = 0
         return True
 
 

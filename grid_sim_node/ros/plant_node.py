@@ -260,7 +260,7 @@ class GridSimNode(ManagedNode):
             elif isinstance(action, CaseComplete):
                 self._case_complete(action)
             elif isinstance(action, DeadlineMissed):
-                self.diagnostics.publish(WARN, "round deadline missed: BESS to local volt-var fallback", {
+                self.diagnostics.publish(WARN, "deadlines", "round deadline missed: BESS to local volt-var fallback", {
                     "period": action.period, "iteration": action.iteration, "bess_nodes": list(action.bess_nodes)})
             elif isinstance(action, Rejected):
                 self.rejections(action.topic, action.reason)
@@ -269,7 +269,7 @@ class GridSimNode(ManagedNode):
         v = c.measurement.voltage_pu
         degraded = any(m != OPTIMISED for m in c.bess_mode)
         level = OK if c.converged and not c.voltage_violations and not degraded else WARN
-        self.diagnostics.publish(level, "period done", {
+        self.diagnostics.publish(level, "rounds", "period done", {
             "period": c.period, "iterations": c.iterations, "converged": c.converged,
             "voltage_violations": c.voltage_violations, "v_max_pu": float(v.max()), "v_min_pu": float(v.min()),
             "plant_clipped_units": c.plant_clipped_units, "rejected_messages": c.rejected_messages,
@@ -293,8 +293,9 @@ class GridSimNode(ManagedNode):
         if self._pace_timer is not None:
             self._pace_timer.cancel()
         seconds = time.perf_counter() - self.wall_start
-        self.diagnostics.publish(OK, "case complete", {"periods": c.periods, "total_iterations": c.total_iterations,
-                                                       "seconds": seconds}, force=True)
+        self.diagnostics.publish(OK, "case", "case complete",
+                                 {"periods": c.periods, "total_iterations": c.total_iterations, "seconds": seconds},
+                                 force=True)
         self.get_logger().info(f"case complete: {c.periods} periods in {seconds:.3f} s")
 
 
