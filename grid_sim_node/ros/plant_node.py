@@ -141,6 +141,7 @@ class GridSimNode(ManagedNode):
         self._next_start_s: float | None = None  # real time: steady s the next period begins
         if factor > 0:
             e.timer(timing.UNCONTROLLED_PACE_S, self._paced_start)
+            e.timer(timing.PACED_CLOCK_S, self._paced_clock)
         self.report_authentication(self.wire, "move the batteries")
         self.get_logger().info(f"configured: case={case} mode={mode} plant={model} periods={self.n_periods} "
                                f"from period {first} "
@@ -212,6 +213,19 @@ class GridSimNode(ManagedNode):
     def _next_period(self) -> None:
         if self.active and self.round is not None and not self.round.done and not self.round.open:
             self._run(self.round.begin_period(time.monotonic()))
+
+    def _paced_clock(self) -> None:
+        """Real time: /clock advances with wall time times the factor between the period starts (kept below the
+        next period's start, which the round machine ticks itself)."""
+        r = self.round
+        if not self.active or r is None or r.period < 0 or r.done:
+            return
+        factor = self.cfg.control.period_s / r.settings.period_budget_s
+        start = r.period * self.cfg.control.period_s
+        elapsed = (time.monotonic() - r.period_opened_s) * factor
+        clock = ClockMsg()
+        clock.clock = _time_msg(start + min(elapsed, self.cfg.control.period_s - PACED_CLOCK_MARGIN_S))
+        self.clock_pub.publish(clock)
 
     def _paced_start(self) -> None:
         if self._next_start_s is not None and time.monotonic() >= self._next_start_s:
@@ -297,6 +311,9 @@ class GridSimNode(ManagedNode):
                                  {"periods": c.periods, "total_iterations": c.total_iterations, "seconds": seconds},
                                  force=True)
         self.get_logger().info(f"case complete: {c.periods} periods in {seconds:.3f} s")
+
+
+PACED_CLOCK_MARGIN_S = 1.0  # sim s: a paced /clock stops this short of the next period's start until it begins
 
 
 def _check_resend(resend_s: float, deadline_s: float) -> None:

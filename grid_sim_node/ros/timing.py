@@ -25,6 +25,7 @@ DEADLINE_CHECK_S = 0.05  # how often the plant checks its round deadline
 START_CHECK_S = 0.05  # how often the plant checks that every round topic has its subscribers
 START_SETTLE_S = 0.5  # graph presence is not yet a DDS match everywhere: the plant waits this long more
 UNCONTROLLED_PACE_S = 0.005  # mode none: one period per tick (the recorder keeps up)
+PACED_CLOCK_S = 0.1  # real-time mode: /clock is published this often between period starts
 DISCOVERY_SCAN_S = 0.5  # how often the recorder scans the graph for new topics of the feeder
 FLUSH_TIMEOUT_S = 5.0  # at exit, how long a node waits for its reliable messages to be acknowledged
 BAG_FLUSH_S = 2.0  # default of the recorder's flush_interval_s: a SIGKILL loses at most this much of the run
