@@ -20,6 +20,11 @@ def test_periods_follow_the_wall_clock_at_the_real_time_factor(cfg, tmp_path):
         conns = [c for c in reader.connections if c.topic == "/grid/period_summary"]
         got = [(t, PeriodSummary.from_msg(reader.deserialize(raw, c.msgtype), "bag"))
                for c, t, raw in reader.messages(connections=conns)]
+        clocks = [c for c in reader.connections if c.topic == "/clock"]
+        sim_s = [(m := reader.deserialize(raw, c.msgtype)).clock.sec + m.clock.nanosec * 1e-9
+                 for c, _, raw in reader.messages(connections=clocks)]
+    # /clock advances with wall time times the factor, not only at period starts, and never goes back
+    assert sim_s == sorted(sim_s) and any(s % cfg.control.period_s > 1.0 for s in sim_s), sim_s[:20]
     assert [s.period for _, s in got] == list(range(PERIODS))
     span_s = (got[-1][0] - got[0][0]) * 1e-9
     expected_s = (PERIODS - 1) * cfg.control.period_s / FACTOR
