@@ -31,9 +31,8 @@ import numpy as np
 from bess_dist_ctrl.control.central_qp import CentralizedSolver
 from bess_dist_ctrl.control.inprocess import AGENTS, BATCHED, KERNELS, mode_runner, run_day, run_static
 from bess_dist_ctrl.control.problem import period_problem
-from grid_sim_node.config import BessSpec, SystemConfig, load_system
-from grid_sim_node.feeder import Feeder, synthetic_buses
-from grid_sim_node.numbering import node_number, node_numbers
+from grid_sim_node.config import SystemConfig, load_system
+from grid_sim_node.feeder import Feeder, synthetic_system
 from grid_sim_node.scenario import injections, static_injections
 
 Injections = Callable[[int], tuple[np.ndarray, np.ndarray]]
@@ -57,27 +56,7 @@ def per_iteration_s(runner: Any, iterations: int) -> float:
 def synthetic(cfg: SystemConfig, n: int, iterations: int,
               zone_size: int = 25) -> tuple[SystemConfig, Feeder, Injections]:
     """A synthetic radial feeder of ``n`` buses cut into connected zones of ``zone_size``, one BESS each."""
-    buses = synthetic_buses(n, seed=n)
-    feeder = Feeder(buses)
-    owner = np.zeros(feeder.m, dtype=np.int64)
-    # zones: grow connected pieces in topological order (a child joins its parent's zone until full)
-    sizes: list[int] = []
-    bess = []
-    for k in range(feeder.m):
-        parent = feeder.parent_reduced[k]
-        if parent >= 0 and sizes[owner[parent]] < zone_size:
-            owner[k] = owner[parent]
-            sizes[owner[k]] += 1
-        else:
-            owner[k] = len(sizes)
-            sizes.append(1)
-            bess.append(node_number(k))
-    z = len(sizes)
-    spec = BessSpec(nodes=tuple(bess), p_max_pu=np.full(z, 0.05), s_max_pu=np.full(z, np.hypot(0.05, 0.03)),
-                    energy_capacity_puh=np.ones(z), soc_min=np.full(z, 0.1), soc_max=np.ones(z))
-    zones = {b: tuple(node_numbers(np.flatnonzero(owner == i))) for i, b in enumerate(bess)}
-    syn = dataclasses.replace(fixed_iterations(cfg, iterations), buses=buses, bess=spec, zones=zones, pv_nodes=(),
-                              source_voltage_pu=1.0)
+    syn, feeder = synthetic_system(fixed_iterations(cfg, iterations), n, zone_size)
     # a fifth of the synthetic peak load: the 10,000-bus feeder at full load sags below 0.5 p.u. (LinDistFlow),
     # which the zones reject as no distribution feeder's voltage
     return syn, feeder, lambda t: injections(syn, 0.0, 0.2)

@@ -17,13 +17,14 @@ No dense n-by-n matrix is ever formed; every solve is a triangular sparse solve,
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from grid_sim_node.config import BusTable
+from grid_sim_node.config import BessSpec, BusTable, SystemConfig
+from grid_sim_node.numbering import node_number, node_numbers
 
 
 @dataclass
@@ -140,3 +141,29 @@ def synthetic_buses(n_nodes: int, seed: int = 0) -> BusTable:
         p_load_peak_pu=p_load,
         q_load_peak_pu=0.5 * p_load,
     )
+
+
+def synthetic_system(cfg: SystemConfig, n_nodes: int, zone_size: int) -> tuple[SystemConfig, Feeder]:
+    """``cfg`` on the synthetic feeder of ``n_nodes`` nodes (:func:`synthetic_buses`, seed ``n_nodes``), cut into
+    connected zones of up to ``zone_size`` nodes grown in topological order (a child joins its parent's zone until
+    it is full), one small BESS at each zone's first node; no PV, source at 1 p.u. For scaling benchmarks and
+    tests."""
+    buses = synthetic_buses(n_nodes, seed=n_nodes)
+    feeder = Feeder(buses)
+    owner = np.zeros(feeder.m, dtype=np.int64)
+    sizes: list[int] = []
+    bess = []
+    for k in range(feeder.m):
+        parent = feeder.parent_reduced[k]
+        if parent >= 0 and sizes[owner[parent]] < zone_size:
+            owner[k] = owner[parent]
+            sizes[owner[k]] += 1
+        else:
+            owner[k] = len(sizes)
+            sizes.append(1)
+            bess.append(node_number(k))
+    z = len(sizes)
+    spec = BessSpec(nodes=tuple(bess), p_max_pu=np.full(z, 0.05), s_max_pu=np.full(z, np.hypot(0.05, 0.03)),
+                    energy_capacity_puh=np.ones(z), soc_min=np.full(z, 0.1), soc_max=np.ones(z))
+    zones = {b: tuple(node_numbers(np.flatnonzero(owner == i))) for i, b in enumerate(bess)}
+    return replace(cfg, buses=buses, bess=spec, zones=zones, pv_nodes=(), source_voltage_pu=1.0), feeder

@@ -26,9 +26,8 @@ from bess_dist_ctrl.control.problem import period_problem
 from bess_dist_ctrl.control.rounds import DualBounds, zone_period_data
 from bess_dist_ctrl.studies.study import day_study, static_study
 from grid_sim_node.choices import DAY
-from grid_sim_node.config import BessSpec, ConfigError, SystemConfig
-from grid_sim_node.feeder import Feeder, synthetic_buses
-from grid_sim_node.numbering import node_number, node_numbers
+from grid_sim_node.config import ConfigError, SystemConfig
+from grid_sim_node.feeder import Feeder, synthetic_system
 from grid_sim_node.plant import Plant
 from grid_sim_node.scenario import case_injections, injections, static_injections
 from grid_sim_node.zones import build_zone_models
@@ -181,27 +180,8 @@ def test_noon_periods_equal_the_round_machines(cfg: SystemConfig, feeder: Feeder
 
 def _synthetic(cfg: SystemConfig, n: int, zone_size: int) -> tuple[SystemConfig, Feeder]:
     """A radial feeder of ``n`` buses in connected zones of ``zone_size`` (as bench/bench_core.py cuts them)."""
-    buses = synthetic_buses(n, seed=n)
-    feeder = Feeder(buses)
-    owner = np.zeros(feeder.m, dtype=np.int64)
-    sizes: list[int] = []
-    bess = []
-    for k in range(feeder.m):
-        parent = feeder.parent_reduced[k]
-        if parent >= 0 and sizes[owner[parent]] < zone_size:
-            owner[k] = owner[parent]
-            sizes[owner[k]] += 1
-        else:
-            owner[k] = len(sizes)
-            sizes.append(1)
-            bess.append(node_number(k))
-    z = len(sizes)
-    spec = BessSpec(nodes=tuple(bess), p_max_pu=np.full(z, 0.05), s_max_pu=np.full(z, np.hypot(0.05, 0.03)),
-                    energy_capacity_puh=np.ones(z), soc_min=np.full(z, 0.1), soc_max=np.ones(z))
-    zones = {b: tuple(node_numbers(np.flatnonzero(owner == i))) for i, b in enumerate(bess)}
-    control = dataclasses.replace(cfg.control, max_iterations=60)
-    return dataclasses.replace(cfg, buses=buses, bess=spec, zones=zones, pv_nodes=(), source_voltage_pu=1.0,
-                               control=control), feeder
+    return synthetic_system(dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, max_iterations=60)),
+                            n, zone_size)
 
 
 @pytest.mark.parametrize("dense_below", [10_000, 0])

@@ -9,7 +9,7 @@ import sys
 import pytest
 from ros_helpers import ROOT, ros_env
 
-from bess_dist_ctrl.ros.bringup import Progress
+from bess_dist_ctrl.analysis.progress import Progress
 
 
 @pytest.mark.parametrize(("extra", "says"), [

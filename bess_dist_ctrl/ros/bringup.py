@@ -40,6 +40,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray
 
+from bess_dist_ctrl.analysis.progress import PERIOD_PROGRESS, Progress
 from bess_dist_ctrl.ros.keys import create as create_keys
 from bess_msgs_py import topics
 from bess_msgs_py.errors import BessError, LaunchError
@@ -101,34 +102,6 @@ def params_file_value(path: Path, name: str, default: float) -> float:
     return float(value)
 
 
-class Progress:
-    """Progress of a long run on stderr: periods done of total, rate and ETA; on a terminal one line
-    rewritten at most twice a second, otherwise a line every ~10 % (logs, make)."""
-
-    def __init__(self, total: int, what: str, stream: object = sys.stderr) -> None:
-        self.total, self.what, self.stream = max(total, 1), what, stream
-        self.tty = bool(getattr(stream, "isatty", lambda: False)())
-        self.t0: float | None = None
-        self._last_s = -1.0
-        self._last_tenth = 0
-
-    def update(self, done: int) -> None:
-        now = time.monotonic()
-        if self.t0 is None:
-            self.t0 = now
-        tenth = 10 * done // self.total
-        if self.tty and now - self._last_s < 0.5 and done < self.total:
-            return
-        if not self.tty and tenth <= self._last_tenth and done < self.total:
-            return
-        self._last_s, self._last_tenth = now, tenth
-        rate = done / (now - self.t0) if now > self.t0 else 0.0
-        eta = f"{(self.total - done) / rate:.0f} s" if rate > 0 else "?"
-        line = f"{self.what} {done}/{self.total} ({100 * done // self.total} %), {rate:.1f} periods/s, ETA {eta}"
-        end = "\n" if not self.tty or done >= self.total else ""
-        print(("\r" if self.tty else "") + line, end=end, file=self.stream, flush=True)
-
-
 @dataclass
 class Launch:
     """What a program driving bringup from Python (the fault campaign) may add to a run; the command
@@ -183,7 +156,7 @@ class Bringup:
         self._in_hook = False
         self.spawned: dict[str, tuple[str, dict[str, object], str]] = {}  # name -> (module, params, params file)
         self.n_periods = args.periods or self.cfg.case_periods(args.case) - args.first_period
-        self.progress = Progress(self.n_periods, "bringup: period")
+        self.progress = Progress(self.n_periods, PERIOD_PROGRESS)
         # activation may itself wait match_timeout_s (as the nodes' parameter files set it) for its peers
         self.transition_timeout_s = timing.transition_timeout_s(max(
             params_file_value(PARAMS_DIR / f, "match_timeout_s", timing.MATCH_TIMEOUT_S)

@@ -108,7 +108,8 @@ class ZoneControllerNode(ManagedNode):
             return TransitionCallbackReturn.FAILURE
         self.round.authenticated = self.wire.authenticated
         e = self.entities
-        self.diagnostics = DiagnosticsPublisher(self, e, hardware_id=f"bess_{bess_node}")  # frame_id of its BatteryState
+        # hardware_id: the BESS, as the frame_id of its BatteryState
+        self.diagnostics = DiagnosticsPublisher(self, e, hardware_id=f"bess_{bess_node}")
         self.pubs = {t: e.publisher(Float64MultiArray, t, ROUND_QOS)
                      for t in (topics.multipliers(bess_node), topics.setpoint(bess_node))}
         e.subscription(Float64MultiArray, topics.zone_measurement(bess_node), self._on_measurement, ROUND_QOS,

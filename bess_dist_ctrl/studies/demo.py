@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from bess_dist_ctrl.analysis.progress import PERIOD_PROGRESS
 from bess_dist_ctrl.studies.study import DAY_MODES, STATIC_MODES, day_study, static_study
 from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE
 from grid_sim_node.config import CONFIG_DIR, SystemConfig, load_system, stressed_variant
@@ -60,12 +61,11 @@ def main() -> int:
                   flush=True)
             cmd = [sys.executable, "-m", "bess_dist_ctrl.bringup", "--mode", mode, "--case", case,
                    "--bag", str(bag), "--overwrite"]
-            with open(log, "w") as err:
-                done = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True)
-            if done.returncode != 0:
-                print(f"bringup failed for {case}/{mode} (exit {done.returncode}); see {log}", file=sys.stderr)
-                return done.returncode
-            print("  " + done.stdout.strip().splitlines()[-1])
+            code, summary = _bringup(cmd, log)
+            if code != 0:
+                print(f"bringup failed for {case}/{mode} (exit {code}); see {log}", file=sys.stderr)
+                return code
+            print("  " + summary)
             bags.append(str(bag))
     report = out / "report"
     print("== comparison from the bags", flush=True)
@@ -74,6 +74,22 @@ def main() -> int:
         return done.returncode
     print(f"report: {report / 'report.html'} (make report-check renders it in headless Chromium and checks it)")
     return 0
+
+
+def _bringup(cmd: list[str], log: Path) -> tuple[int, str]:
+    """Run one bringup: every node's output into ``log``, its progress lines (a line every 10 %) shown on
+    stderr as well; (exit code, its JSON summary line)."""
+    with open(log, "w") as out:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            out.write(line)
+            if line.startswith(PERIOD_PROGRESS):
+                print("  " + line.rstrip(), file=sys.stderr, flush=True)
+        stdout = proc.stdout.read() if proc.stdout else ""
+        code = proc.wait()
+    lines = stdout.strip().splitlines()
+    return code, lines[-1] if lines else ""
 
 
 if __name__ == "__main__":
