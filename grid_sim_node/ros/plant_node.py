@@ -133,7 +133,8 @@ class GridSimNode(ManagedNode):
                 self.pubs[topic] = e.publisher(msgtype, topic, ROUND_QOS)
             e.subscription(Float64MultiArray, topics.setpoint(b), lambda msg, b=b: self._on_setpoint(b, msg),
                            ROUND_QOS, raw=True)
-        e.timer(timing.DEADLINE_CHECK_S, self._check_deadline)
+        # paced: check often enough that a short period closes near its time (a quarter of it), not 50 ms late
+        e.timer(min(timing.DEADLINE_CHECK_S, settings.period_budget_s / 4), self._check_deadline)
         self.rejections = RejectionLog(self)
         self._start_timer = None
         self._pace_timer = None
