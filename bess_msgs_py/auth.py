@@ -1,4 +1,4 @@
-"""Application-level message authentication: HMAC-SHA256 tags with a key per link (pure Python, no ROS).
+"""Application-level message authentication: keyed BLAKE2b tags with a key per link (pure Python, no ROS).
 
 Every packet that can move a battery or steer another controller carries one tag per receiver as
 extra ``layout.dim`` entries of its ``Float64MultiArray`` (size 0, stride 0, after the data blocks),
@@ -6,16 +6,18 @@ so the message stays the standard type every ROS tool decodes::
 
     label = "mac:<receiver node>:<run id>:<64 hex digits>"
 
-The tag is HMAC-SHA256, under the key of the (sender, receiver) link, of the run id, the relative
+The tag is keyed BLAKE2b-256 (RFC 7693's MAC mode), under the key of the (sender, receiver) link, of
+the run id, the relative
 topic, the labels and sizes of the data blocks and the float64 data (which holds the (period,
 iteration) key and the stamp). A node holds only the keys of its own links
 (:mod:`bess_dist_ctrl.keys` writes one file per node), so it cannot forge another node's packets
-to a third node. HMAC gives integrity and origin, not confidentiality (docs/security.md). A packet
+to a third node. The tag gives integrity and origin, not confidentiality (docs/security.md). A packet
 from another run fails by its run id.
 """
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import json
 import os
@@ -30,7 +32,7 @@ from bess_msgs_py import cdr
 from bess_msgs_py.errors import ConfigError, MessageRejected
 
 TAG_PREFIX = cdr.TAG_LABEL
-TAG_HEX = cdr.TAG_VARIABLE  # HMAC-SHA256 as hex digits
+TAG_HEX = cdr.TAG_VARIABLE  # the 256-bit tag as hex digits
 KEY_BYTES = 32
 KEYSTORE_SUFFIX = ".key.json"
 
@@ -47,9 +49,16 @@ def _header(run_id: str, topic: str, dims: cdr.Dims) -> bytes:
     return b"\x00".join((run_id.encode("utf-8"), topic.encode("utf-8"), layout.encode("utf-8"), b""))
 
 
+def _mac(key: bytes, covered: bytes) -> str:
+    """The tag of ``covered`` under ``key``: keyed BLAKE2b with a 256-bit digest (RFC 7693's MAC mode, in
+    Python's standard library), as 64 hex digits. Measured in the nodes, HMAC-SHA256 through OpenSSL cost
+    about twice as much per packet (docs/security.md)."""
+    return hashlib.blake2b(covered, key=key, digest_size=32).hexdigest()
+
+
 def _digest(key: bytes, run_id: str, topic: str, dims: cdr.Dims, data: np.ndarray | memoryview | bytes) -> str:
     payload = data.tobytes() if isinstance(data, np.ndarray) else bytes(data)
-    return hmac.digest(key, _header(run_id, topic, dims) + payload, "sha256").hex()
+    return _mac(key, _header(run_id, topic, dims) + payload)
 
 
 @dataclass(frozen=True)
@@ -97,7 +106,7 @@ class Authenticator:
         values = np.ascontiguousarray(data, dtype="<f8")
         covered = _header(self.run_id, topic, dims) + values.tobytes()
         return cdr.encode_tagged(dims, values, [(_tag_head(r, self.run_id),
-                                                 hmac.digest(self.keys[r], covered, "sha256").hex().encode())
+                                                 _mac(self.keys[r], covered).encode())
                                                 for r in receivers])
 
     def verify(self, topic: str, raw: bytes, sender: str) -> cdr.ArrayView:

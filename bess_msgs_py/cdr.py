@@ -27,7 +27,7 @@ from bess_msgs_py.errors import MalformedCdrError
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 TAG_LABEL = "mac:"  # a dimension label of an authentication tag (bess_msgs_py.auth)
-TAG_VARIABLE = 64  # its last 64 characters (the HMAC hex digest) change from message to message
+TAG_VARIABLE = 64  # its last 64 characters (the tag's hex digits) change from message to message
 _U32 = struct.Struct("<I")
 _U32X2 = struct.Struct("<II")
 _HEADER = len(CDR_LE_HEADER)
