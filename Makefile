@@ -13,7 +13,8 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[ros,dev]'
+	@# setuptools warns about every editable install (BuildBackendWarning); nothing to act on, so not shown
+	PYTHONWARNINGS=ignore $(BIN)/python -m pip install -q -e '.[ros,dev]'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -67,7 +67,7 @@ class CentralControllerNode(ManagedNode):
         self.diagnostics = DiagnosticsPublisher(self, e)
         e.subscription(Float64MultiArray, topics.GRID_STATE, self._on_state, ROUND_QOS, raw=True)
         self.round.plant_timeout_s = plant_timeout_s
-        e.timer(timing.NEIGHBOUR_CHECK_S, lambda: self._run(self.round.on_tick(time.monotonic())))
+        e.timer(timing.NEIGHBOUR_CHECK_S, self._tick)
         self.rejections = RejectionLog(self)
         try:
             self.wire = Wire(self, {topics.setpoint(b): [topics.PLANT_NODE] for b in cfg.bess.nodes},
@@ -110,6 +110,12 @@ class CentralControllerNode(ManagedNode):
             self.rejections(err.topic, err.reason)
             return
         self._run(self.round.on_state(st, time.monotonic()))
+
+    def _tick(self) -> None:
+        """Deadline checks; a tick the executor still delivers after cleanup destroyed the timer finds no
+        round machine and does nothing (it used to raise and end the process)."""
+        if self.round is not None:
+            self._run(self.round.on_tick(time.monotonic()))
 
     def _run(self, actions: list) -> None:
         for action in actions:

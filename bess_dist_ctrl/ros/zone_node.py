@@ -117,7 +117,7 @@ class ZoneControllerNode(ManagedNode):
         for nb in self.round.neighbours:
             e.subscription(Float64MultiArray, topics.multipliers(nb), lambda msg, nb=nb: self._on_multipliers(nb, msg),
                            ROUND_QOS, raw=True)
-        e.timer(timing.NEIGHBOUR_CHECK_S, lambda: self._run(self.round.on_tick(time.monotonic())))
+        e.timer(timing.NEIGHBOUR_CHECK_S, self._tick)
         self.valid_nodes = set(range(1, cfg.buses.n_nodes + 1))
         self.report_authentication(self.wire, "steer this controller")
         self.get_logger().info(f"configured: BESS {bess_node}, zone nodes {model.node_numbers}, "
@@ -182,6 +182,12 @@ class ZoneControllerNode(ManagedNode):
         self.rejections(err.topic, err.reason)
 
     # --- actions -> DDS ----------------------------------------------------------------------------
+    def _tick(self) -> None:
+        """Deadline checks; a tick the executor still delivers after cleanup destroyed the timer finds no
+        round machine and does nothing (it used to raise and end the process)."""
+        if self.round is not None:
+            self._run(self.round.on_tick(time.monotonic()))
+
     def _run(self, actions: list) -> None:
         for action in actions:
             if isinstance(action, Send):
