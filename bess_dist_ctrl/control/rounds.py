@@ -27,9 +27,9 @@ and answers from that round on; a lost measurement is skipped the same way. A pl
 ``plant_timeout_s`` is reported once (:class:`PlantLost`); the zone then follows the newest
 measurement it hears within ``catch_up_s`` of the first (the next one, if 0), whatever its period (a
 restarted plant, or a healed partition whose backlog arrives first). A measurement keyed beyond the next
-period is rejected, and so is a neighbour packet, unless its tag proved it the sender's
-(``authenticated``): then this zone lost track of the plant (a partition, a backlog delivered
-late) and catches up with it.
+period is rejected unless its tag proved it the plant's (``authenticated``): then this zone lost
+track of the plant (a partition, a backlog delivered late) and catches up with it. A neighbour
+packet keyed beyond the next period is always rejected (it would be stored until its period).
 A neighbour packet with a value
 beyond :class:`DualBounds` is rejected, the zone's own dual iterate is kept inside them, and a
 non-finite figure never leaves the zone.
@@ -158,7 +158,7 @@ class ZoneRound:
     active: bool = True
     bounds: DualBounds = field(default_factory=DualBounds)
     plant_timeout_s: float = math.inf
-    authenticated: bool = False  # every packet it acts on carries a verified tag from its sender (bess_msgs_py.auth)
+    authenticated: bool = False  # its measurements carry a verified tag from the plant (bess_msgs_py.auth)
     catch_up_s: float = 0.0  # a plant heard again after it was lost: collect this long, then follow the newest, s
     agent: ZoneAgent = field(init=False)
 
@@ -279,7 +279,7 @@ class ZoneRound:
                     or max(map(abs, mm.rho.tolist())) > rho_bound):
                 raise MessageRejected(topic, "multipliers beyond the bounds of the problem "
                                       f"(|nu - dT kappa| <= {nu_bound:.3g}, |rho| <= {rho_bound:.3g})")
-            if self.period >= 0 and mm.period > self.period + 1 and not self.authenticated:
+            if self.period >= 0 and mm.period > self.period + 1:  # stored until its period: keep that bounded
                 raise MessageRejected(topic, f"keyed to period {mm.period}, beyond the next one ({self.period + 1})")
             if mm.iteration > self.stop.max_iterations + 1:
                 raise MessageRejected(topic, f"keyed to iteration {mm.iteration}, beyond the cap of a period "

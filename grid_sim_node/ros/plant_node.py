@@ -15,6 +15,7 @@ does the same from any state.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import replace
 
@@ -140,6 +141,7 @@ class GridSimNode(ManagedNode):
         self._pace_timer = None
         self._ready_since: float | None = None
         self._next_start_s: float | None = None  # real time: steady s the next period begins
+        self._clock_s = -math.inf  # the last /clock published, sim s
         if factor > 0:
             e.timer(timing.UNCONTROLLED_PACE_S, self._paced_start)
             e.timer(timing.PACED_CLOCK_S, self._paced_clock)
@@ -224,8 +226,14 @@ class GridSimNode(ManagedNode):
         factor = self.cfg.control.period_s / r.settings.period_budget_s
         start = r.period * self.cfg.control.period_s
         elapsed = (time.monotonic() - r.period_opened_s) * factor
+        self._publish_clock(start + min(elapsed, self.cfg.control.period_s - PACED_CLOCK_MARGIN_S))
+
+    def _publish_clock(self, stamp_s: float) -> None:
+        """/clock at ``stamp_s``, never behind what it said before (a paced tick may have run ahead of the
+        stamp the case's end carries)."""
+        self._clock_s = max(self._clock_s, stamp_s)
         clock = ClockMsg()
-        clock.clock = _time_msg(start + min(elapsed, self.cfg.control.period_s - PACED_CLOCK_MARGIN_S))
+        clock.clock = _time_msg(self._clock_s)
         self.clock_pub.publish(clock)
 
     def _paced_start(self) -> None:
@@ -260,9 +268,7 @@ class GridSimNode(ManagedNode):
                 else:
                     self.pubs[action.topic].publish(self.wire.encode(action.topic, msg))
             elif isinstance(action, ClockTick):
-                clock = ClockMsg()
-                clock.clock = _time_msg(action.stamp_s)
-                self.clock_pub.publish(clock)
+                self._publish_clock(action.stamp_s)
             elif isinstance(action, PeriodClosed):
                 self._period_diagnostics(action)
                 if action.last or self.mode == NONE:  # mode none is paced by its timer
