@@ -239,7 +239,8 @@ class ScenarioRun:
         v_min = np.array([s.v_min_pu for s in summaries])
         modes = [tuple(int(m) for m in s.bess_mode) for s in summaries]
         beyond = sum(not self._within(s, z) for s in summaries for z in range(len(cfg.bess.nodes)))
-        lost, lost_s = self._bag_loss(b)
+        bag = self._read_bag()
+        lost, lost_s = self._bag_loss(b, bag[0]) if bag is not None else (-1, None)
         print(f"campaign: {self.name}: modes per period {[''.join(map(str, m)) for m in modes]}, "
               f"back at {self.rejoined_at}", file=sys.stderr)
         row: dict[str, object] = {
@@ -247,7 +248,7 @@ class ScenarioRun:
             "stalled": len(summaries) < self.periods, "setpoints_beyond_ratings": beyond,
             "overvoltage_minutes": float(over_voltage(v_max, cfg.v_upper_pu).sum() * per),
             "undervoltage_minutes": float(under_voltage(v_min, cfg.v_lower_pu).sum() * per),
-            "rejoin_periods": self._rejoin(modes), "rejected": self._rejected(),
+            "rejoin_periods": self._rejoin(modes), "rejected": bag[1] if bag is not None else -1,
             "messages_lost_in_bag": lost, "fallback_bess_periods": int(sum(m != OPTIMISED for ms in modes for m in ms)),
             "authentication": self.sc.authentication}
         if lost_s is not None:
@@ -282,25 +283,33 @@ class ScenarioRun:
     def _recovered(self) -> Path:
         return self.bag.with_name(self.bag.name + "_recovered")
 
-    def _bag_messages(self) -> tuple[dict[str, list[int]], Path]:
-        """Per once-a-period topic, the wall stamps (ns) of its messages in the bag (recovered if need be)."""
-        path = self.bag
-        if not (path / "metadata.yaml").exists():
-            path = recover(self.bag, self._recovered()).path
+    def _read_bag(self) -> tuple[dict[str, list[int]], int] | None:
+        """One pass over the bag (recovered first if the recorder was killed): the wall stamps (ns) of each
+        once-a-period topic's messages, and the messages the nodes rejected (the largest ``rejected_messages``
+        of each node's diagnostics, summed); None if the bag cannot be read."""
         wanted = {"/" + topics.PERIOD_SUMMARY, *("/" + topics.battery_state(b) for b in self.cfg.bess.nodes)}
         stamps: dict[str, list[int]] = {t: [] for t in wanted}
-        with AnyReader([path], default_typestore=TYPESTORE) as reader:
-            for conn, t, _ in reader.messages():
-                if conn.topic in wanted:
-                    stamps[conn.topic].append(t)
-        return stamps, path
-
-    def _bag_loss(self, b: Bringup) -> tuple[int, float | None]:
+        rejected: dict[str, int] = {}
         try:
-            stamps, _ = self._bag_messages()
+            path = self.bag if (self.bag / "metadata.yaml").exists() else recover(self.bag, self._recovered()).path
+            with AnyReader([path], default_typestore=TYPESTORE) as reader:
+                for conn, t, raw in reader.messages():
+                    if conn.topic in wanted:
+                        stamps[conn.topic].append(t)
+                    elif conn.topic == "/" + topics.DIAGNOSTICS:
+                        for st in reader.deserialize(raw, conn.msgtype).status:
+                            node = st.name.split(":")[0]  # statuses are named "<node>: <concern>"
+                            for kv in st.values:
+                                if kv.key == "rejected_messages":
+                                    rejected[node] = max(rejected.get(node, 0), int(kv.value))
         except (BessError, OSError, ValueError) as err:  # rosbags' errors are ValueError/OSError kinds
             print(f"campaign: {self.name}: bag unreadable: {err}", file=sys.stderr)
-            return -1, None
+            return None
+        return stamps, int(sum(rejected.values()))
+
+    def _bag_loss(self, b: Bringup, stamps: dict[str, list[int]]) -> tuple[int, float | None]:
+        """Once-a-period messages the plant published that the bag lacks (before the kill, for recorder_kill)
+        and, for recorder_kill, the wall time before the kill the bag lacks."""
         killed = self.events.get("killed") if self.sc.kill and self.sc.kill[0] == topics.RECORDER_NODE else None
         if killed is None:
             expected = len(b.summary_log)
@@ -308,27 +317,11 @@ class ScenarioRun:
         # published before the kill: the summaries bringup had by then (its clock and the bag's are the wall's)
         offset = time.time() - time.monotonic()
         expected = sum(1 for at, _ in b.summary_log if at + offset < killed)
-        last = max((max(v) for v in stamps.values() if v), default=0) * 1e-9
+        # what the bag lacks before the kill reaches back to its last message, or to the first period if it has
+        # none (the recorder died before its first flush)
+        first = b.summary_log[0][0] + offset if b.summary_log else killed
+        last = max((max(v) * 1e-9 for v in stamps.values() if v), default=first)
         return int(sum(max(0, expected - len(v)) for v in stamps.values())), max(0.0, killed - last)
-
-    def _rejected(self) -> int:
-        """Messages the nodes rejected, from their last diagnostics in the bag (``rejected_messages``)."""
-        path = self.bag if (self.bag / "metadata.yaml").exists() else self._recovered()
-        last: dict[str, int] = {}
-        try:
-            with AnyReader([path], default_typestore=TYPESTORE) as reader:
-                for conn, _, raw in reader.messages():
-                    if conn.topic != "/" + topics.DIAGNOSTICS:
-                        continue
-                    for st in reader.deserialize(raw, conn.msgtype).status:
-                        for kv in st.values:
-                            if kv.key == "rejected_messages":
-                                node = st.name.split(":")[0]  # statuses are named "<node>: <concern>"
-                                last[node] = max(last.get(node, 0), int(kv.value))
-        except (BessError, OSError, ValueError) as err:
-            print(f"campaign: {self.name}: bag unreadable: {err}", file=sys.stderr)
-            return -1
-        return int(sum(last.values()))
 
 
 # --- network namespaces --------------------------------------------------------------------------------
