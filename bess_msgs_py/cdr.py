@@ -91,13 +91,9 @@ def _dim_chunks(dims: Dims) -> bytes:
 def encode(dims: Dims, data: np.ndarray, data_offset: int = 0) -> bytes:
     """Serialise a Float64MultiArray with ``dims`` = ((label, size, stride), ...) and float64 ``data``.
 
-    Trailing authentication tags (``mac:`` labels, new in every message) are appended to the cached
-    bytes of the data dims rather than cached themselves."""
-    data_dims = without_tags(dims)
-    body = _dim_chunks(data_dims)
-    if len(data_dims) != len(dims):
-        body += b"".join(_dim_chunk(*d) for d in dims[len(data_dims):])
-    return _assemble(len(dims), body, data_offset, np.ascontiguousarray(data, dtype="<f8"))
+    The dims' bytes are cached (a topic's layout rarely changes); authentication tags, new in every
+    message, go through :func:`encode_tagged` instead."""
+    return _assemble(len(dims), _dim_chunks(dims), data_offset, np.ascontiguousarray(data, dtype="<f8"))
 
 
 def _assemble(n_dims: int, body: bytes, data_offset: int, values: np.ndarray) -> bytes:
