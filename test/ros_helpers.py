@@ -32,14 +32,20 @@ def run_bringup(bag: Path, mode: str, case: str = "static", env: dict[str, str] 
     try:
         out, err = proc.communicate(timeout=timeout_s)
     except subprocess.TimeoutExpired:
-        proc.send_signal(2)  # bringup stops its own children on SIGINT; never leave a run behind
-        proc.communicate(timeout=60)
+        stop_bringup(proc)
         raise
     if proc.returncode != 0:
         raise AssertionError(f"bringup exited {proc.returncode}:\n{err[-4000:]}")
     lines = [ln for ln in out.splitlines() if ln.strip()]
     assert len(lines) == 1, f"expected one JSON line on stdout, got {out!r}"
     return json.loads(lines[0])
+
+
+def stop_bringup(proc: subprocess.Popen) -> None:
+    """SIGINT a bringup that still runs (it stops its own children) and wait for it: never leave a run behind."""
+    if proc.poll() is None:
+        proc.send_signal(2)
+        proc.communicate(timeout=60)
 
 
 def start_bringup(bag: Path, mode: str, case: str = "static", env: dict[str, str] | None = None,

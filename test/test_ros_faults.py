@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_helpers import ROOT, Probe, keystore, read_bag, ros_env, start_bringup, wait_active
+from ros_helpers import ROOT, Probe, keystore, read_bag, ros_env, start_bringup, stop_bringup, wait_active
 
 from bess_dist_ctrl.ros.bringup import ZONE_MODULE, node_command
 from bess_msgs_py.messages import PeriodSummary
@@ -75,9 +75,7 @@ def test_a_controller_killed_with_sigkill_and_started_again_rejoins_and_the_feed
         _out, err = proc.communicate(timeout=240)
     finally:
         probe.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            proc.communicate(timeout=60)
+        stop_bringup(proc)
         if fresh is not None:
             fresh.send_signal(signal.SIGINT)
             fresh.wait(timeout=30)
@@ -141,9 +139,7 @@ def test_a_recorder_killed_with_sigkill_leaves_a_bag_the_recover_command_makes_r
         _, err = proc.communicate(timeout=120)
     finally:
         probe.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            proc.communicate(timeout=60)
+        stop_bringup(proc)
     assert proc.returncode != 0 and "recorder exited early" in err, err[-2000:]
     assert not (bag / "metadata.yaml").exists() and list(bag.glob("*.mcap"))
     with pytest.raises(Exception):  # noqa: B017 - whatever rosbags raises: it cannot open the bag as it is
@@ -205,9 +201,7 @@ def test_forged_unsigned_replayed_and_impersonating_packets_over_dds_are_rejecte
         _, err = proc.communicate(timeout=120)
     finally:
         probe.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            proc.communicate(timeout=60)
+        stop_bringup(proc)
     assert proc.returncode == 0, err[-3000:]
     for topic, reason in ((topics.setpoint(25), "no tag"), (topics.setpoint(27), "does not verify"),
                           (topics.setpoint(33), "from run"), (topics.setpoint(21), "does not verify"),

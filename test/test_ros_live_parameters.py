@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from ros_helpers import Probe, read_bag, ros_env, start_bringup, wait_active
+from ros_helpers import Probe, read_bag, ros_env, start_bringup, stop_bringup, wait_active
 
 from bess_msgs_py.messages import PeriodSummary
 
@@ -35,9 +35,7 @@ def test_a_narrower_band_set_live_is_refused_when_bad_applied_next_period_when_g
         _, err = proc.communicate(timeout=180)
     finally:
         probe.close()
-        if proc.poll() is None:
-            proc.send_signal(2)
-            proc.communicate(timeout=60)
+        stop_bringup(proc)
     assert proc.returncode == 0, err[-3000:]
     msgs = read_bag(bag)
     retuned: dict[str, int] = {}

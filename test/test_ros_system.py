@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from ros_helpers import ROOT, Probe, read_bag, ros_env, run_bringup, start_bringup, wait_active
+from ros_helpers import ROOT, Probe, read_bag, ros_env, run_bringup, start_bringup, stop_bringup, wait_active
 
 from bess_dist_ctrl.control.inprocess import run_day, run_static
 from bess_msgs_py.messages import PeriodSummary, Setpoint
@@ -197,8 +197,7 @@ def test_deactivated_controller_holds_its_bess_while_the_rest_carries_on(cfg, tm
     try:
         _, err = proc.communicate(timeout=120)
     except subprocess.TimeoutExpired:
-        proc.send_signal(2)
-        proc.communicate(timeout=60)
+        stop_bringup(proc)
         raise
     assert proc.returncode == 0, err[-3000:]
     msgs = read_bag(bag)
