@@ -124,6 +124,11 @@ def checked_seconds(name: str, value: object, positive: bool = False) -> float:
     return float(value)
 
 
+def _given(values: dict[str, object]) -> dict[str, object]:
+    """The live parameters set to a value (NaN, their default, means as in the system file)."""
+    return {n: v for n, v in values.items() if not (isinstance(v, float) and math.isnan(v))}
+
+
 class LiveParameters:
     """The parameters of a node an operator may change while it runs, through the standard parameter
     services (``ros2 param set``): the numbers of :data:`grid_sim_node.config.LIVE_PARAMETERS` (NaN, the
@@ -143,9 +148,7 @@ class LiveParameters:
 
     def resolve(self, cfg: SystemConfig) -> SystemConfig:
         """At configure: the system file's config with the parameters given on the command line; ConfigError."""
-        given = {n: v for n in LIVE_PARAMETERS
-                 if not (isinstance(v := self.node.get_parameter(n).value, float) and math.isnan(v))}
-        self.cfg = retuned(cfg, given)
+        self.cfg = retuned(cfg, _given({n: self.node.get_parameter(n).value for n in LIVE_PARAMETERS}))
         return self.cfg
 
     def current_seconds(self) -> dict[str, float]:
@@ -159,8 +162,7 @@ class LiveParameters:
         if not live and not secs:
             return SetParametersResult(successful=True)
         try:
-            cfg = retuned(self.cfg, {n: v for n, v in live.items()
-                                     if not (isinstance(v, float) and math.isnan(v))})
+            cfg = retuned(self.cfg, _given(live))
             seconds = {**self.current_seconds(),
                        **{n: checked_seconds(n, v, self.seconds[n]) for n, v in secs.items()}}
             self.apply(cfg, seconds)
