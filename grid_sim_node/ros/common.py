@@ -65,7 +65,9 @@ class ManagedNode(LifecycleNode):
         self.finalized = False  # shut down through the lifecycle: nothing left to do, the process ends
 
     def on_cleanup(self, state: object) -> TransitionCallbackReturn:
-        """Destroy what configure created."""
+        """Destroy what configure created, once its subscribers have what it published last (a hold sent at
+        deactivate right before cleanup would otherwise die with its publisher; bounded by FLUSH_TIMEOUT_S)."""
+        flush_publishers(self)
         self.entities.destroy()
         self.round = None
         return TransitionCallbackReturn.SUCCESS
