@@ -10,7 +10,7 @@
     the plant (grid_sim), the zone controllers (bess_ctrl), the centralised controller (central_ctrl), a bag recorder,
     bringup, replay, the in-process studies and the report.</description>
   <maintainer email="maintainers@users.noreply.bessdistctrl.example">bess-dist-ctrl maintainers</maintainer>
-  <license>TODO: the project declares no license yet</license>
+  <license>Apache-2.0</license>
 
   <buildtool_depend>python3-setuptools</buildtool_depend>
 

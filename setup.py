@@ -28,8 +28,12 @@ class TextRequiresPython(Distribution):
     colcon-python-setup-py, its issues 33 and 56). The text is what the metadata writes anyway.
     """
 
-    def parse_config_files(self, *args: object, **kwargs: object) -> None:
-        super().parse_config_files(*args, **kwargs)
+    def parse_config_files(self, filenames: list[str] | None = None, ignore_option_errors: bool = False) -> None:
+        if filenames is None and not Path("pyproject.toml").is_file():
+            # colcon build --symlink-install runs this file, linked, in its build directory, where it links
+            # setup.py and setup.cfg but not pyproject.toml: read the metadata from the checkout's
+            filenames = [*self.find_config_files(), str(HERE / "pyproject.toml")]
+        super().parse_config_files(filenames, ignore_option_errors)
         for holder in (self, self.metadata):
             value = getattr(holder, "python_requires", None)
             if value is not None:

@@ -68,10 +68,9 @@ def sourced_env(install: Path, base: dict[str, str]) -> dict[str, str]:
     return dict(pairs)
 
 
-@pytest.fixture(scope="module")
-def workspace(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
-    """``colcon build`` of the checkout into a temporary workspace, and the sourced environment of its install."""
-    ws = tmp_path_factory.mktemp("colcon_ws")
+def colcon_build(ws: Path, *options: str) -> Workspace:
+    """``colcon build [options]`` of the checkout, linked as ``src/bess_dist_ctrl`` of the new workspace ``ws``,
+    and the sourced environment of its install."""
     (ws / "src").mkdir()
     (ws / "src" / PACKAGE).symlink_to(ROOT, target_is_directory=True)
     base = ros_env(random.randint(1, 101))
@@ -79,11 +78,17 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
         base.pop(var, None)  # nothing of the checkout or of another workspace
     base["COLCON_HOME"] = str(ws / "colcon_home")  # no user defaults or mixins
     cmd = [colcon_executable(), "--log-base", str(ws / "log"), "build", "--base-paths", str(ws / "src"),
-           "--build-base", str(ws / "build"), "--install-base", str(ws / "install")]
+           "--build-base", str(ws / "build"), "--install-base", str(ws / "install"), *options]
     done = subprocess.run(cmd, cwd=ws, env=base, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, f"colcon build failed:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
     assert f"Finished <<< {PACKAGE}" in done.stdout
     return Workspace(ws, ws / "install", sourced_env(ws / "install", base))
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
+    """``colcon build`` of the checkout into a temporary workspace."""
+    return colcon_build(tmp_path_factory.mktemp("colcon_ws"))
 
 
 def ros2_run_path(package: str, executable: str) -> Path:
@@ -107,6 +112,8 @@ def test_build_installs_an_ament_package(workspace: Workspace, monkeypatch: pyte
     manifest = parse_package(share / "package.xml")
     assert manifest.name == PACKAGE and manifest.package_format == 3
     assert manifest.get_build_type() == "ament_python"
+    assert [str(lic) for lic in manifest.licenses] == ["Apache-2.0"]
+    assert "Apache License" in (ROOT / "LICENSE").read_text()
     assert RUN_DEPENDENCIES <= {d.name for d in manifest.exec_depends}
     wanted = {p.relative_to(ROOT) for pattern in CONFIG_GLOBS for p in ROOT.glob(pattern)}
     installed = {p.relative_to(share) for p in (share / "config").rglob("*") if p.is_file()}
@@ -214,6 +221,28 @@ def test_tool_executables_run_from_the_install_tree(workspace: Workspace, tmp_pa
     done = subprocess.run([str(ros2_run_path(PACKAGE, "replay")), "--help"], env=workspace.env, cwd=tmp_path,
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 0 and "--rate" in done.stdout, done.stderr[-3000:]
+
+
+def test_symlink_install_runs_the_checkout(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> None:
+    """``colcon build --symlink-install``: the executables are where ``ros2 run`` looks, and they run the
+    checkout's modules and config (an edit takes effect without a rebuild); the static study runs from there."""
+    ws = colcon_build(tmp_path_factory.mktemp("colcon_symlink_ws"), "--symlink-install")
+    lib = ws.install / PACKAGE / "lib" / PACKAGE
+    assert {p.name for p in lib.iterdir() if os.access(p, os.X_OK)} == set(EXECUTABLES)
+    share = ws.install / PACKAGE / "share" / PACKAGE
+    assert (share / "config" / "system.yaml").resolve() == ROOT / "config" / "system.yaml"
+    probe = ("import json, os, bess_dist_ctrl, bess_msgs_py, grid_sim_node, grid_sim_node.config as c; "
+             "print(json.dumps({'modules': [os.path.realpath(m.__file__) for m in "
+             "(bess_dist_ctrl, bess_msgs_py, grid_sim_node)], 'config': os.path.realpath(c.CONFIG_DIR)}))")
+    done = subprocess.run([sys.executable, "-c", probe], env=ws.env, cwd=tmp_path, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr[-3000:]
+    where = json.loads(done.stdout)
+    assert all(Path(m).is_relative_to(ROOT) for m in where["modules"]) and Path(where["config"]) == ROOT / "config"
+    done = subprocess.run([str(lib / "study"), "static", "--json"], env=ws.env, cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads(done.stdout)["distributed"]["violation_fraction"] == 0.0
 
 
 def test_config_dir_is_found_in_checkout_then_ament_index_then_prefix(tmp_path: Path,
