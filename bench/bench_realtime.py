@@ -4,7 +4,9 @@ For each factor F (0 = lock-step, as fast as the rounds go) one bringup of the d
 over ``--periods`` periods from ``--first-period`` (default 11:30, the PV peak); prints one JSON
 object with, per factor: the wall time of the case, iterations per period (mean, max), the share of
 periods that converged before their time was up, the energy lost (loss_physical, MWh), minutes above
-1.05 p.u., and the largest difference of the applied setpoints from the lock-step run (p.u.).
+1.05 p.u., the largest difference of the applied setpoints from the lock-step run (p.u.), and the gap
+to the centralised optimum (every run has the reference central_ctrl, ``--reference``): the periods whose
+optimum came in time, the summed gap over the summed optimum objective and the largest gap (p.u.).
 
     PYTHONPATH=. .venv/bin/python bench/bench_realtime.py [--factors 0 6000 600 60] [--periods 60]
 """
@@ -44,7 +46,7 @@ def main() -> int:
         bag = out / f"rt_{factor:g}"
         run = run_bringup(bag, "distributed", case="day", env=env, timeout_s=7200,
                           extra=["--first-period", str(args.first_period), "--periods", str(args.periods),
-                                 "--real-time-factor", str(factor), "--quiet"])
+                                 "--real-time-factor", str(factor), "--reference", "--quiet"])
         s = sorted((PeriodSummary.from_msg(m, "bag") for m in read_bag(bag)["/grid/period_summary"]),
                    key=lambda x: x.period)
         p = np.array([x.p_applied_pu for x in s])
@@ -52,6 +54,7 @@ def main() -> int:
         if reference is None:
             reference = (p, q)
         its = np.array([x.iterations for x in s])
+        with_optimum = [x for x in s if x.objective_gap_pu is not None]
         rows.append({
             "real_time_factor": factor, "periods": len(s), "run_s": run["run_s"],
             "period_wall_s": cfg.control.period_s / factor if factor else None,
@@ -63,6 +66,10 @@ def main() -> int:
                                          * cfg.control.period_s / 60.0),
             "max_setpoint_diff_from_lockstep_pu": float(max(np.abs(p - reference[0]).max(),
                                                             np.abs(q - reference[1]).max())),
+            "periods_with_optimum": len(with_optimum),
+            "objective_gap_relative": (sum(x.objective_gap_pu for x in with_optimum)
+                                       / sum(x.optimum_objective_pu for x in with_optimum)) if with_optimum else None,
+            "objective_gap_max_pu": max((x.objective_gap_pu for x in with_optimum), default=None),
         })
     print(json.dumps({"first_period": args.first_period, "periods": args.periods, "runs": rows}))
     shutil.rmtree(out)

@@ -1,6 +1,7 @@
 """Benchmark of the ROS 2 system as real processes (localhost, its own ROS_DOMAIN_ID).
 
-Prints: the MAC cost per message and the 24-hour run with and without authentication, the static
+Prints: the MAC cost per message and the 24-hour run with and without authentication (``--pairs`` of
+each, in ABBA order; the day figures are means, the overhead that of the summed times), the static
 distributed case after start-up (period 0 to the end, as the plant measured it), the
 24-hour distributed run time, the
 mean wall time of one dual-ascent iteration over DDS (plant -> 7 controllers -> multipliers ->
@@ -74,7 +75,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--periods", type=int, default=1440, help="periods of the day case (1440 = 24 h)")
     ap.add_argument("--out", default="", help="keep the bags here (default: a temporary directory)")
-    ap.add_argument("--auth-first", action="store_true", help="run the authenticated day first (default: last)")
+    ap.add_argument("--auth-first", action="store_true", help="start with the authenticated day (default: without)")
+    ap.add_argument("--pairs", type=int, default=2,
+                    help="days with and without authentication, alternating ABBA... (default 2: four days)")
     args = ap.parse_args()
     cfg = load_system()
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_ros_"))
@@ -89,16 +92,22 @@ def main() -> int:
     per_iter_ros_ms = 1e3 * static_case_s / static["iterations_total"]
     per_iter_local_ms = 1e3 * in_process_s / ref_static.iterations
 
-    # both days in one run, in alternating order (--auth-first), so that a machine getting slower or
-    # faster during the run does not pass for the cost of authentication
+    # the days with and without authentication in one run, ordered ABBA (BAAB with --auth-first) so that
+    # neither a machine getting slower or faster during the run nor running first or second passes for the
+    # cost of authentication; the overhead is that of the summed times of each kind
     runs = [("day_distributed_no_auth", ["--no-authentication"]), ("day_distributed", [])]
-    done = {}
-    for name, extra in (runs[::-1] if args.auth_first else runs):
-        done[name] = run_bringup(out / name, "distributed", case="day", env=env,
-                                 extra=["--periods", str(args.periods), *extra], timeout_s=7200)
-    day, day_plain = done["day_distributed"], done["day_distributed_no_auth"]
+    if args.auth_first:
+        runs = runs[::-1]
+    order = [runs[(i + i // 2) % 2] for i in range(2 * max(args.pairs, 1))]  # A B B A A B B A ...
+    done: dict[str, list[dict]] = {name: [] for name, _ in runs}
+    for i, (name, extra) in enumerate(order):
+        done[name].append(run_bringup(out / f"{name}_{i}", "distributed", case="day", env=env,
+                                      extra=["--periods", str(args.periods), *extra], timeout_s=7200))
+    day, day_plain = done["day_distributed"][-1], done["day_distributed_no_auth"][-1]
+    auth_s = [r["run_s"] for r in done["day_distributed"]]
+    plain_s = [r["run_s"] for r in done["day_distributed_no_auth"]]
     ref_day = run_day(cfg, "distributed", periods=args.periods)
-    msgs = read_bag(out / "day_distributed")
+    msgs = read_bag(out / f"day_distributed_{max(i for i, (n, _) in enumerate(order) if n == 'day_distributed')}")
     summaries = sorted((PeriodSummary.from_msg(m, "bag") for m in msgs["/grid/period_summary"]),
                        key=lambda s: s.period)
     p = np.array([s.p_applied_pu for s in summaries])
@@ -108,10 +117,14 @@ def main() -> int:
         "static_case_s": round(static_case_s, 3), "static_from_activation_s": static["run_s"],
         "static_startup_s": static["startup_s"],
         "static_iterations": static["iterations_total"],
-        "day_periods": day["periods"], "day_distributed_s": day["run_s"], "day_iterations": day["iterations_total"],
+        "day_periods": day["periods"], "day_distributed_s": round(sum(auth_s) / len(auth_s), 3),
+        "day_iterations": day["iterations_total"],
         "day_in_process_s": round(ref_day.seconds, 3),
-        "day_without_authentication_s": day_plain["run_s"],
-        "authentication_overhead": round(day["run_s"] / day_plain["run_s"] - 1.0, 4),
+        "day_without_authentication_s": round(sum(plain_s) / len(plain_s), 3),
+        "day_order": [name for name, _ in order],
+        "day_distributed_runs_s": auth_s, "day_without_authentication_runs_s": plain_s,
+        "authentication_overhead": round(sum(auth_s) / sum(plain_s) - 1.0, 4),
+        "authentication_overhead_per_pair": [round(a / b - 1.0, 4) for a, b in zip(auth_s, plain_s, strict=True)],
         # CPU seconds of every process over the whole run (start-up included), to see where a cost lands
         "day_cpu_s": cpu_by_role(day["cpu_s"]), "day_without_authentication_cpu_s": cpu_by_role(day_plain["cpu_s"]),
         **mac_cost_us(),

@@ -47,7 +47,13 @@ LAYOUTS: dict[str, tuple[tuple[str, str], ...]] = {
     "grid/period_summary": (("iterations", "count"), ("loss_eq13_pu", "pu"), ("loss_physical_pu", "pu"),
                             ("regulation_cost_pu", "pu"), ("v_max_pu", "pu"), ("v_min_pu", "pu"),
                             ("bess_nodes", "node"), ("p_applied_pu", "pu"), ("q_applied_pu", "pu"),
-                            ("soc", "fraction"), ("bess_mode", "code"), ("converged", "flag")),
+                            ("soc", "fraction"), ("bess_mode", "code"), ("converged", "flag"),
+                            # against the centralised optimum of the period (central/period_optimum), both on
+                            # the plant's model: empty blocks when no optimum arrived before the period closed
+                            ("optimum_objective_pu", "pu"), ("objective_gap_pu", "pu")),
+    # centralised controller in its reference role -> plant, once per period: the exact optimum's setpoints
+    # (within the limits), for the period summary's gap; they move no battery
+    "central/period_optimum": (("bess_nodes", "node"), ("p_optimum_pu", "pu"), ("q_optimum_pu", "pu")),
 }
 
 

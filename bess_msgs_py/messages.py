@@ -322,11 +322,16 @@ class PeriodSummary(_Labelled):
     soc: np.ndarray
     bess_mode: np.ndarray  # per BESS: protocol.OPTIMISED, FALLBACK or HELD (what drove it this period)
     converged: bool = True  # the stop rule was met (not the iteration cap, nor the period's time running out)
+    # eq. (13) loss plus regulation cost at the period's centralised optimum and the applied setpoints' excess
+    # over it, both on the plant's model; None when no optimum arrived before the period closed
+    optimum_objective_pu: float | None = None
+    objective_gap_pu: float | None = None
 
     def _blocks(self) -> list:
         return [self.iterations, self.loss_eq13_pu, self.loss_physical_pu, self.regulation_cost_pu,
                 self.v_max_pu, self.v_min_pu, self.bess_nodes, self.p_applied_pu, self.q_applied_pu,
-                self.soc, self.bess_mode, float(self.converged)]
+                self.soc, self.bess_mode, float(self.converged), _optional(self.optimum_objective_pu),
+                _optional(self.objective_gap_pu)]
 
     @classmethod
     def from_msg(cls, msg, topic: str, valid_bess: set[int] | None = None) -> PeriodSummary:
@@ -339,7 +344,46 @@ class PeriodSummary(_Labelled):
                                          "v_max_pu", "v_min_pu")}
         return cls(d.period, d.iteration, d.stamp_s, int(s.pop("iterations")), **s, bess_nodes=bess,
                    p_applied_pu=b["p_applied_pu"].copy(), q_applied_pu=b["q_applied_pu"].copy(), soc=b["soc"].copy(),
-                   bess_mode=b["bess_mode"].astype(int), converged=bool(b["converged"][0] == 1.0))
+                   bess_mode=b["bess_mode"].astype(int), converged=bool(b["converged"][0] == 1.0),
+                   optimum_objective_pu=_from_optional(b["optimum_objective_pu"], topic, "optimum_objective_pu"),
+                   objective_gap_pu=_from_optional(b["objective_gap_pu"], topic, "objective_gap_pu"))
+
+
+def _optional(value: float | None) -> list[float]:
+    """An optional scalar as a block: empty for None."""
+    return [] if value is None else [float(value)]
+
+
+def _from_optional(block: np.ndarray, topic: str, name: str) -> float | None:
+    if len(block) > 1:
+        raise MessageRejected(topic, f"block '{name}' has {len(block)} values, expected 0 or 1")
+    return float(block[0]) if len(block) else None
+
+
+@dataclass(frozen=True)
+class PeriodOptimum(_Labelled):
+    """central/period_optimum: the exact optimum of one period's problem (the centralised controller in its
+    reference role), its setpoints within the limits; the plant evaluates them for the summary's gap."""
+
+    LAYOUT: ClassVar[str] = "central/period_optimum"
+
+    period: int
+    iteration: int
+    stamp_s: float
+    bess_nodes: list[int]
+    p_optimum_pu: np.ndarray
+    q_optimum_pu: np.ndarray
+
+    def _blocks(self) -> list:
+        return [self.bess_nodes, self.p_optimum_pu, self.q_optimum_pu]
+
+    @classmethod
+    def from_msg(cls, msg, topic: str, valid_bess: set[int] | None = None) -> PeriodOptimum:
+        d = decode("central/period_optimum", msg, topic)
+        b = d.blocks
+        bess = _nodes(b["bess_nodes"], topic, valid_bess, "BESS node")
+        _same_size(topic, len(bess), p_optimum_pu=b["p_optimum_pu"], q_optimum_pu=b["q_optimum_pu"])
+        return cls(d.period, d.iteration, d.stamp_s, bess, b["p_optimum_pu"].copy(), b["q_optimum_pu"].copy())
 
 
 @dataclass(frozen=True)

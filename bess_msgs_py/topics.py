@@ -41,6 +41,7 @@ DIAGNOSTICS = "diagnostics"
 BUS_VOLTAGE = "grid/bus_voltage"
 GRID_STATE = "grid/state"
 PERIOD_SUMMARY = "grid/period_summary"
+PERIOD_OPTIMUM = "central/period_optimum"  # the centralised optimum of each period, for the summary's gap
 # the message type of every topic of one feeder that is not a labelled Float64MultiArray
 BATTERY_STATE_TYPE = "sensor_msgs/msg/BatteryState"
 ARRAY_TYPE = "std_msgs/msg/Float64MultiArray"
@@ -50,7 +51,8 @@ CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 
 def feeder_topics(bess_nodes: list[int] | tuple[int, ...]) -> dict[str, str]:
     """Every relative topic of one feeder (the clock excepted) -> its message type."""
-    out = {BUS_VOLTAGE: ARRAY_TYPE, GRID_STATE: ARRAY_TYPE, PERIOD_SUMMARY: ARRAY_TYPE, DIAGNOSTICS: DIAGNOSTICS_TYPE}
+    out = {BUS_VOLTAGE: ARRAY_TYPE, GRID_STATE: ARRAY_TYPE, PERIOD_SUMMARY: ARRAY_TYPE, PERIOD_OPTIMUM: ARRAY_TYPE,
+           DIAGNOSTICS: DIAGNOSTICS_TYPE}
     for b in bess_nodes:
         out[zone_measurement(b)] = ARRAY_TYPE
         out[setpoint(b)] = ARRAY_TYPE

@@ -88,6 +88,11 @@ class Plant:
         gap = spec.soc_reference * spec.energy_capacity_puh - self.energy_puh
         return regulation_cost_pu(self.cfg.soc_weight_k, gap, self.cfg.control.period_h, self.r_bb, p_applied_pu)
 
+    def objective_pu(self, measurement: PlantMeasurement) -> float:
+        """What the controllers minimise, for ``measurement`` of the current period: the eq. (13) loss plus
+        the regulation cost of eq. (23), p.u."""
+        return measurement.flow.loss_eq13_pu + self.regulation_cost_pu(measurement.applied.p_pu)
+
     def advance(self, applied: LimitedSetpoints) -> None:
         """End the period: integrate the BESS energy with the applied active power (eq. 15)."""
         self.energy_puh = advance_energy(self.energy_puh, applied.p_pu, self.cfg.control.period_h)

@@ -34,6 +34,12 @@ until its deadline) sends the messages that opened it once more, unchanged (same
 Every controller answers a repeated message with what it sent for it before, so a lost measurement,
 multiplier packet or setpoint costs one resend interval instead of a deadline and a fallback, and
 the iterates stay those of a loss-free run. A repeat is idempotent: no state changes on either side.
+
+Optimality: with ``publish_state`` the plant sends ``grid/state (t, 0)`` in every mode; a centralised
+controller in its reference role answers with the period's exact optimum (``central/period_optimum``).
+If it arrives while period ``t`` is under way, the summary of ``t`` carries that optimum's objective and
+the applied setpoints' excess over it, both evaluated on the plant's own model (an optimum that arrives
+later is counted and leaves the summary without them). It never changes what is applied.
 """
 
 from __future__ import annotations
@@ -46,7 +52,15 @@ import numpy as np
 
 from bess_msgs_py import topics
 from bess_msgs_py.errors import ProtocolError
-from bess_msgs_py.messages import BatteryReading, BusVoltage, GridState, PeriodSummary, Setpoint, ZoneMeasurement
+from bess_msgs_py.messages import (
+    BatteryReading,
+    BusVoltage,
+    GridState,
+    PeriodOptimum,
+    PeriodSummary,
+    Setpoint,
+    ZoneMeasurement,
+)
 from bess_msgs_py.protocol import CLOSE_STAMP_S, FALLBACK, HELD, HOLD_ITERATION, OPTIMISED, StopRule, stamp_s
 from grid_sim_node.choices import CENTRALIZED, DISTRIBUTED, NONE, PLANT_MODES
 from grid_sim_node.config import SystemConfig
@@ -94,6 +108,7 @@ class PeriodClosed:
     bess_mode: tuple[int, ...]  # per BESS: protocol.OPTIMISED, FALLBACK (in any round) or HELD at the close
     rejected_messages: int  # messages rejected so far in the case
     last: bool  # the case is complete
+    objective_gap_pu: float | None = None  # excess over the period's centralised optimum, if one arrived
 
 
 @dataclass(frozen=True)
@@ -132,6 +147,9 @@ class PlantRoundSettings:
     round_deadline_s: float = math.inf  # steady-clock wait for a round's setpoints before fallback, s
     resend_after_s: float = math.inf  # steady-clock wait before a late round's opening messages go out again, s
     period_budget_s: float = math.inf  # steady-clock length of a period (real-time pacing), s: then it closes
+    # send grid/state at every period's start in every mode (a centralised controller in its reference role
+    # answers with the period's optimum, central/period_optimum, for the summary's gap)
+    publish_state: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in PLANT_MODES:
@@ -143,13 +161,13 @@ class PlantRoundSettings:
     @classmethod
     def from_config(cls, cfg: SystemConfig, mode: str, n_periods: int | None,
                     round_deadline_s: float = math.inf, resend_after_s: float = math.inf,
-                    real_time_factor: float = 0.0) -> PlantRoundSettings:
+                    real_time_factor: float = 0.0, publish_state: bool = False) -> PlantRoundSettings:
         """The settings of a feeder described by ``cfg``; ``real_time_factor`` F > 0: a period lasts
         ``period_s / F`` of the steady clock (0: lock-step, as fast as the rounds go)."""
         budget = cfg.control.period_s / real_time_factor if real_time_factor > 0 else math.inf
         return cls(mode, tuple(cfg.bess.nodes), zone_node_numbers(cfg), cfg.buses.n_nodes, cfg.control.stop_rule,
                    cfg.control.period_s, n_periods, cfg.v_lower_pu, cfg.v_upper_pu, round_deadline_s, resend_after_s,
-                   budget)
+                   budget, publish_state)
 
 
 class PlantRound:
@@ -188,6 +206,8 @@ class PlantRound:
         self.duplicates = 0  # setpoints that arrived again, identical: ignored (not rejections)
         self.late = 0  # setpoints of a round that had moved on when they arrived: ignored (not rejections)
         self._voltage = np.ones(settings.n_nodes)  # the last measured node voltages (fallback's input)
+        self._optimum: PeriodOptimum | None = None  # the centralised optimum of the period under way
+        self.late_optima = 0  # optima that arrived after their period closed (its summary has no gap)
         self._last: tuple[np.ndarray, np.ndarray, PlantMeasurement] | None = None
 
     # --- events ------------------------------------------------------------------------------------
@@ -198,7 +218,7 @@ class PlantRound:
         t = self.period + 1
         if self._retuned is not None:  # an operator's change takes effect at a period boundary
             self.settings, self._retuned, self.retuned_at = self._retuned, None, t
-        self.period, self.open, self._last = t, True, None
+        self.period, self.open, self._last, self._optimum = t, True, None, None
         self.period_opened_s = now_s
         self.fallback -= self._rejoining  # controllers that spoke since the last round: awaited from the start
         self._rejoining.clear()
@@ -208,12 +228,14 @@ class PlantRound:
         actions: list[Action] = [ClockTick(stamp)]
         zeros = np.zeros(len(self.bess_nodes))
         mode = self.settings.mode
+        state = Send(topics.GRID_STATE, GridState(t, 0, stamp, self._state_nodes, self.plant.p_base,
+                                                  self.plant.q_base, self.bess_nodes, self.plant.energy_puh.copy()))
+        if mode != CENTRALIZED and self.settings.publish_state:
+            actions.append(state)  # for a reference optimum only: not repeated with a late round's opening
         if mode == CENTRALIZED:
             self.iteration = 1
             self._new_round(now_s)
-            self._opening = [Send(topics.GRID_STATE, GridState(t, 0, stamp, self._state_nodes, self.plant.p_base,
-                                                               self.plant.q_base, self.bess_nodes,
-                                                               self.plant.energy_puh.copy()))]
+            self._opening = [state]
             actions += self._opening
             actions += self._try_round(now_s)
         elif mode == DISTRIBUTED:
@@ -267,6 +289,19 @@ class PlantRound:
         self._got[bess_node] = sp
         self._awaited.discard(bess_node)
         return self._try_round(now_s)
+
+    def on_optimum(self, optimum: PeriodOptimum) -> list[Action]:
+        """The centralised optimum of a period arrived: kept for the period's summary if that period is
+        still under way (a late one is counted; it changes nothing that was applied)."""
+        if optimum.bess_nodes != self.bess_nodes:
+            return self._reject(topics.PERIOD_OPTIMUM, f"BESS {optimum.bess_nodes}, expected {self.bess_nodes}")
+        if self.open and optimum.period == self.period:
+            self._optimum = optimum
+        elif optimum.period <= self.period:
+            self.late_optima += 1
+        else:
+            return self._reject(topics.PERIOD_OPTIMUM, f"period {optimum.period} ahead of the plant's {self.period}")
+        return []
 
     def on_tick(self, now_s: float) -> list[Action]:
         """Deadline check: a round open longer than ``round_deadline_s`` closes with what it has; before that,
@@ -384,6 +419,11 @@ class PlantRound:
             actions.append(self._bus_voltage(iterations, self._stamp(iterations), measurement))
         applied = measurement.applied
         regulation = plant.regulation_cost_pu(applied.p_pu)
+        optimum_objective = gap = None
+        if self._optimum is not None:  # evaluated like the applied setpoints: same model, limits, period
+            optimum_objective = plant.objective_pu(plant.measure(self._optimum.p_optimum_pu,
+                                                                 self._optimum.q_optimum_pu))
+            gap = plant.objective_pu(measurement) - optimum_objective
         plant.advance(applied)
         v = measurement.voltage_pu
         self._voltage = v
@@ -394,7 +434,7 @@ class PlantRound:
         actions.append(Send(topics.PERIOD_SUMMARY, PeriodSummary(
             t, 0, stamp, iterations, measurement.flow.loss_eq13_pu, measurement.flow.loss_physical_pu, regulation,
             float(v.max()), float(v.min()), self.bess_nodes, applied.p_pu, applied.q_pu, soc,
-            np.array(modes, dtype=float), converged)))
+            np.array(modes, dtype=float), converged, optimum_objective, gap)))
         for z, b in enumerate(self.bess_nodes):
             actions.append(Send(topics.battery_state(b), BatteryReading(t, stamp, b, float(soc[z]),
                                                                         float(applied.p_pu[z]))))
@@ -404,7 +444,7 @@ class PlantRound:
         last = s.n_periods is not None and t + 1 >= s.n_periods
         actions.append(PeriodClosed(t, iterations, converged, measurement, regulation,
                                     count_outside(v, s.v_lower_pu, s.v_upper_pu), int(np.sum(applied.clipped)),
-                                    tuple(sorted(self.held)), modes, self.rejected, last))
+                                    tuple(sorted(self.held)), modes, self.rejected, last, gap))
         if last:
             self.done = True
             actions += [ClockTick(stamp), CaseComplete(t + 1, self.total_iterations)]

@@ -18,6 +18,7 @@ from bess_dist_ctrl.analysis.progress import Progress
     (["--first-period", "1400", "--periods", "50"], "has 40 periods from period 1400"),
     (["--real-time-factor", "-1"], "--real-time-factor must be"),
     (["--config", "/nonexistent/system.yaml"], "system.yaml"),
+    (["--mode", "centralized", "--reference"], "--reference is for --mode distributed"),
 ])
 def test_a_bad_argument_fails_at_once_naming_it_and_leaves_no_bag(tmp_path, extra, says):
     bag = tmp_path / "bag"
@@ -44,3 +45,14 @@ def test_progress_writes_a_line_every_tenth_when_not_on_a_terminal():
     lines = stream.getvalue().splitlines()
     assert len(lines) == 10 and lines[0].startswith("bringup: period 20/200 (10 %)") and "ETA" in lines[0]
     assert lines[-1].startswith("bringup: period 200/200 (100 %)")
+
+
+def test_the_reference_runs_by_default_in_real_time_only():
+    from bess_dist_ctrl.ros.bringup import parse_args, with_reference
+
+    base, rt = ["--case", "day", "--bag", "b"], ["--real-time-factor", "60"]
+    assert not with_reference(parse_args(["--mode", "distributed", *base]))
+    assert with_reference(parse_args(["--mode", "distributed", *base, *rt]))
+    assert not with_reference(parse_args(["--mode", "distributed", *base, *rt, "--no-reference"]))
+    assert with_reference(parse_args(["--mode", "distributed", *base, "--reference"]))
+    assert not with_reference(parse_args(["--mode", "none", *base, *rt]))

@@ -14,7 +14,7 @@ FACTOR, PERIODS = 300.0, 6  # 60 s periods in 0.2 s each
 
 def test_periods_follow_the_wall_clock_at_the_real_time_factor(cfg, tmp_path):
     bag = tmp_path / "paced"
-    run_bringup(bag, "distributed", case="day", timeout_s=180,
+    summary = run_bringup(bag, "distributed", case="day", timeout_s=180,
                 extra=["--first-period", "700", "--periods", str(PERIODS), "--real-time-factor", str(FACTOR)])
     with AnyReader([bag], default_typestore=TYPESTORE) as reader:
         conns = [c for c in reader.connections if c.topic == "/grid/period_summary"]
@@ -34,3 +34,13 @@ def test_periods_follow_the_wall_clock_at_the_real_time_factor(cfg, tmp_path):
     cap = cfg.control.stop_rule.max_iterations
     assert all(s.iterations >= 1 and (s.converged or s.iterations < cap) for _, s in got), [
         (s.iterations, s.converged) for _, s in got]
+    # the reference central_ctrl (on by default in real time) gave the summaries their gap to the optimum: never
+    # below it on the linear plant beyond rounding, small for a converged period (the stop rule met has left up
+    # to 4e-4 of the optimum here), and the run's JSON reports it
+    gaps = {s.period: (s.objective_gap_pu, s.converged) for _, s in got if s.objective_gap_pu is not None}
+    assert len(gaps) >= PERIODS - 1, gaps  # the first period may close before its optimum comes
+    assert all(g > -1e-9 for g, _ in gaps.values()), gaps
+    optimum = {s.period: s.optimum_objective_pu for _, s in got}
+    assert all(g < 1e-3 * optimum[t] for t, (g, converged) in gaps.items() if converged), gaps
+    assert summary["reference_periods"] == len(gaps) and summary["objective_gap_pu_max"] == max(
+        g for g, _ in gaps.values())

@@ -87,6 +87,7 @@ class PeriodOutcome:
     regulation_cost_pu: float
     solve_ms: float = 0.0
     history: list[IterationRecord] = field(default_factory=list)
+    objective_gap_pu: float | None = None  # excess over the centralised optimum (a reference run), p.u.
 
     @property
     def loss_eq13_pu(self) -> float:
@@ -102,17 +103,22 @@ class ModeRunner:
 
     def __init__(self, cfg: SystemConfig, feeder: Feeder, mode: str, plant_model: str, soc_initial: float,
                  injections: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
-                 n_periods: int | None = None) -> None:
+                 n_periods: int | None = None, reference: bool = False) -> None:
+        """``reference``: a zone mode's periods are also solved exactly by a centralised controller in its
+        reference role, so each outcome has the gap to the optimum (``objective_gap_pu``)."""
         if mode not in STUDY_MODES:
             raise ConfigError("mode", "mode", f"expected one of {STUDY_MODES}, got {mode!r}")
         self.cfg = cfg
         self.mode = mode
         self.plant = Plant(cfg, feeder, plant_model, soc_initial)
         self._next: tuple[np.ndarray, np.ndarray] | None = None
-        self.round = PlantRound(self.plant, PlantRoundSettings.from_config(cfg, plant_mode(mode), n_periods),
+        reference = reference and mode in ZONE_MODES
+        self.round = PlantRound(self.plant, PlantRoundSettings.from_config(cfg, plant_mode(mode), n_periods,
+                                                                           publish_state=reference),
                                 injections or self._given_injections)
         self.zones = zone_rounds(cfg, feeder, mode) if mode in ZONE_MODES else []
-        self.central = CentralRound(cfg, feeder) if mode == CENTRALIZED else None
+        self.central = (CentralRound(cfg, feeder) if mode == CENTRALIZED
+                        else CentralRound(cfg, feeder, reference=True) if reference else None)
         self._routes: dict[str, list[Callable[[object, float], list]]] = {}
         self._setpoint_owner = {topics.setpoint(b): b for b in cfg.bess.nodes}
         for b in cfg.bess.nodes:
@@ -124,6 +130,7 @@ class ModeRunner:
                     lambda mm, now, zr=zr, nb=nb: zr.on_multipliers(nb, mm, now))
         if self.central is not None:
             self._routes[topics.GRID_STATE] = [lambda st, now: self.central.on_state(st, now)]
+            self._routes[topics.PERIOD_OPTIMUM] = [lambda opt, now: self.round.on_optimum(opt)]
 
     def _given_injections(self, period: int) -> tuple[np.ndarray, np.ndarray]:
         if self._next is None:
@@ -159,7 +166,7 @@ class ModeRunner:
                 queue.extend(self.deliver(action))
             elif isinstance(action, PeriodClosed):
                 closed = action
-            elif isinstance(action, CentralReport):
+            elif isinstance(action, CentralReport) and not self.central.reference:
                 solve_ms, elastic = action.solve_ms, action.elastic
             elif isinstance(action, Rejected):  # in one process nothing is lost, late or forged
                 raise ProtocolError(f"in-process round rejected a message: {action.topic}: {action.reason}")
@@ -168,7 +175,8 @@ class ModeRunner:
         applied = closed.measurement.applied
         return PeriodOutcome(applied.p_pu.copy(), applied.q_pu.copy(), closed.measurement, closed.iterations,
                              closed.converged and not elastic, closed.regulation_cost_pu, solve_ms,
-                             _history(self.cfg.bess.nodes, closed.iterations, setpoints, voltages) if record else [])
+                             _history(self.cfg.bess.nodes, closed.iterations, setpoints, voltages) if record else [],
+                             closed.objective_gap_pu)
 
 
 AGENTS = "agents"  # every zone its own round machine and ZoneAgent, as the ROS nodes run them (the reference)

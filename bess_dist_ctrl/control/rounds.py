@@ -48,7 +48,7 @@ from bess_dist_ctrl.control.dual_ascent import StepRule, ZoneAgent, ZoneLimits, 
 from bess_dist_ctrl.control.problem import PeriodProblem, period_problem
 from bess_msgs_py import topics
 from bess_msgs_py.errors import MessageRejected
-from bess_msgs_py.messages import GridState, Multipliers, Setpoint, ZoneMeasurement
+from bess_msgs_py.messages import GridState, Multipliers, PeriodOptimum, Setpoint, ZoneMeasurement
 from bess_msgs_py.protocol import HOLD_ITERATION, StopRule, check_fresh
 from grid_sim_node.battery import limit_setpoints
 from grid_sim_node.config import SystemConfig
@@ -395,10 +395,14 @@ class ZoneRound:
 
 
 class CentralRound:
-    """The centralised controller's side: one exact QP per period, setpoints ``(t, 1)`` within the limits."""
+    """The centralised controller's side: one exact QP per period, setpoints ``(t, 1)`` within the limits.
 
-    def __init__(self, cfg: SystemConfig, feeder: Feeder) -> None:
+    ``reference``: the same solve, answered as ``central/period_optimum (t, 0)`` instead of setpoints; it
+    moves no battery and only measures how far the controllers in charge end from the optimum."""
+
+    def __init__(self, cfg: SystemConfig, feeder: Feeder, reference: bool = False) -> None:
         self.cfg = cfg
+        self.reference = reference
         self.bess_nodes = list(cfg.bess.nodes)
         self.solver = CentralizedSolver(feeder, reduced_index(cfg.bess.nodes), cfg.soc_weight_k, cfg.control.period_h)
         self.state_nodes = list(range(2, cfg.buses.n_nodes + 1))
@@ -434,8 +438,11 @@ class CentralRound:
         return [PlantLost(0, -1, now_s - heard)]
 
     def deactivate(self, stamp_s: float) -> list:
-        """Hold every BESS at P = Q = 0 (always within the limits) and stop answering."""
+        """Hold every BESS at P = Q = 0 (always within the limits) and stop answering; a reference holds
+        nothing (it commands nothing)."""
         self.active = False
+        if self.reference:
+            return []
         return [Send(topics.setpoint(b), Setpoint(max(self.last_period, 0), HOLD_ITERATION, stamp_s, 0.0, 0.0,
                                                   0.0, 0.0)) for b in self.bess_nodes]
 
@@ -459,9 +466,13 @@ class CentralRound:
         sol = self.solver.solve(period_problem(cfg, st.p_base_pu, st.q_base_pu, st.energy_puh))
         lim = limit_setpoints(cfg.bess, st.energy_puh, sol.p_pu, sol.q_pu, cfg.control.period_h)
         self.last_period = st.period
-        self._answer = [Send(topics.setpoint(b), Setpoint(st.period, 1, st.stamp_s, float(lim.p_pu[z]),
-                                                          float(lim.q_pu[z]), 0.0, 0.0))
-                        for z, b in enumerate(self.bess_nodes)]
+        if self.reference:
+            self._answer = [Send(topics.PERIOD_OPTIMUM, PeriodOptimum(st.period, 0, st.stamp_s, self.bess_nodes,
+                                                                      lim.p_pu, lim.q_pu))]
+        else:
+            self._answer = [Send(topics.setpoint(b), Setpoint(st.period, 1, st.stamp_s, float(lim.p_pu[z]),
+                                                              float(lim.q_pu[z]), 0.0, 0.0))
+                            for z, b in enumerate(self.bess_nodes)]
         actions: list = list(self._answer)
         actions.append(CentralReport(st.period, sol.status, sol.elastic, sol.solve_ms, int(lim.clipped.sum()),
                                      self.rejected))

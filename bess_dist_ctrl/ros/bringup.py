@@ -4,7 +4,9 @@
         --bag bags/NAME [--namespace /feeder_a] [--plant lindistflow|distflow] [--periods N]
 
 Processes: recorder, plant (``grid_sim``), and for ``distributed`` one ``bess_ctrl_<N>`` per BESS, for
-``centralized`` one ``central_ctrl``. Bringup itself is a small ROS node: it waits until the
+``centralized`` one ``central_ctrl``. With ``--reference`` (the default with ``--real-time-factor``) a
+distributed run also has a ``central_ctrl`` in its reference role: it commands nothing and gives every
+period summary its gap to the centralised optimum. Bringup itself is a small ROS node: it waits until the
 recorder's subscriptions are in the graph, drives configure/activate through each managed node's
 ``change_state`` service (controllers first, the plant last: activating the plant starts the
 case), waits for the last ``grid/period_summary``, then takes the managed nodes down through their
@@ -203,12 +205,15 @@ class Bringup:
             for b in self.cfg.bess.nodes:
                 self._spawn(ZONE_MODULE, f"bess_ctrl_{b}", {"bess_node": b}, "controller.yaml")
                 managed.append(f"bess_ctrl_{b}")
-        elif a.mode == CENTRALIZED:
-            self._spawn(CENTRAL_MODULE, "central_ctrl", {}, "centralized.yaml")
+        reference = with_reference(a)
+        if a.mode == CENTRALIZED or reference:
+            self._spawn(CENTRAL_MODULE, "central_ctrl", {"role": "reference"} if reference else {},
+                        "centralized.yaml")
             managed.append("central_ctrl")
         self._spawn(PLANT_MODULE, "grid_sim", {"case": a.case, "mode": a.mode, "plant_model": a.plant,
                                                   "periods": a.periods, "first_period": a.first_period,
-                                                  "real_time_factor": a.real_time_factor},
+                                                  "real_time_factor": a.real_time_factor,
+                                                  "publish_grid_state": str(reference).lower()},
                     "grid_sim.yaml")
         managed.append("grid_sim")
         return managed
@@ -360,10 +365,16 @@ class Bringup:
             if self.keystore is not None:
                 shutil.rmtree(self.keystore, ignore_errors=True)
         iterations = [self.summaries[t].iterations for t in sorted(self.summaries)]
+        gaps = [g for t in sorted(self.summaries) if (g := self.summaries[t].objective_gap_pu) is not None]
+        optima = [o for t in sorted(self.summaries) if (o := self.summaries[t].optimum_objective_pu) is not None]
+        gap = ({"reference_periods": len(gaps), "objective_gap_pu_mean": sum(gaps) / len(gaps),
+                "objective_gap_pu_max": max(gaps), "objective_gap_relative": sum(gaps) / sum(optima)}
+               if gaps and sum(optima) > 0 else {"reference_periods": len(gaps)} if with_reference(self.args) else {})
         return {"mode": self.args.mode, "case": self.args.case, "namespace": self.ns, "bag": str(self.args.bag),
                 "authentication": self.args.authentication,
                 "periods": len(self.summaries), "iterations_total": int(sum(iterations)),
                 "iterations_max": int(max(iterations, default=0)),
+                "converged_periods": sum(s.converged for s in self.summaries.values()), **gap,
                 "startup_s": round(t_active - t0, 3), "run_s": round(t_done - t_active, 3),
                 "cpu_s": {n: round(c, 2) for n, c in self.cpu_s.items() if c is not None}, "exit_codes": codes}
 
@@ -399,6 +410,13 @@ class Bringup:
         return codes
 
 
+def with_reference(args: argparse.Namespace) -> bool:
+    """Whether the run has a reference central_ctrl: as asked, else in a real-time distributed run."""
+    if args.mode != DISTRIBUTED:
+        return False
+    return args.real_time_factor > 0 if getattr(args, "reference", None) is None else bool(args.reference)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """bringup's command line, parsed."""
     return build_parser().parse_args(argv)
@@ -419,6 +437,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--first-period", type=int, default=0, help="start at this period of the case (default 0)")
     ap.add_argument("--real-time-factor", type=float, default=0.0, help="0: lock-step, as fast as the rounds go "
                     "(default); F > 0: a period lasts period_s / F wall seconds and closes on time")
+    ap.add_argument("--reference", action=argparse.BooleanOptionalAction, default=None,
+                    help="distributed mode: also run central_ctrl in its reference role, so every period summary has "
+                         "its gap to the centralised optimum (default: on with --real-time-factor, off in lock-step)")
     ap.add_argument("--config", default=str(DEFAULT_SYSTEM_FILE), help="the system file (default config/system.yaml)")
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds to wait for the case to finish")
     ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -438,6 +459,8 @@ def check_args(args: argparse.Namespace) -> str | None:
         return f"--first-period must be 0 or more, got {args.first_period}"
     if not (0.0 <= args.real_time_factor < float("inf")):
         return f"--real-time-factor must be a finite number >= 0, got {args.real_time_factor}"
+    if args.reference and args.mode != DISTRIBUTED:
+        return f"--reference is for --mode {DISTRIBUTED} (the {args.mode} mode has no gap to measure)"
     if not args.timeout > 0:
         return f"--timeout must be positive, got {args.timeout}"
     try:

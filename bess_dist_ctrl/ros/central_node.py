@@ -6,6 +6,10 @@ clipped by the inverter limits so nothing out of limits leaves; their convergenc
 (one-shot solve). Lifecycle as the zone controller's: configure creates, cleanup destroys,
 deactivate holds every BESS at P = Q = 0.
 
+With ``role:=reference`` it commands nothing: beside the zone controllers (the plant run with
+``publish_grid_state:=true``) it answers each period with the same exact solve on
+``central/period_optimum`` (t, 0), which gives every period summary its gap to the optimum.
+
 Run: ``python -m bess_dist_ctrl.centralized --ros-args --params-file config/ros/centralized.yaml``.
 """
 
@@ -34,12 +38,16 @@ from grid_sim_node.ros.common import (
     RejectionLog,
     Wire,
     activate_when_matched,
+    choice_parameter,
     declare_number,
     load_config,
     run_node,
     seconds_parameter,
 )
 from grid_sim_node.rounds import Rejected, Send
+
+CONTROLLER, REFERENCE = "controller", "reference"
+ROLES = (CONTROLLER, REFERENCE)
 
 
 class CentralControllerNode(ManagedNode):
@@ -49,6 +57,7 @@ class CentralControllerNode(ManagedNode):
         super().__init__(topics.CENTRAL_NODE)
         declare_number(self, "plant_timeout_s", timing.PLANT_TIMEOUT_S,
                        "steady s without grid/state before the plant is reported lost (ERROR)")
+        self.declare_parameter("role", CONTROLLER)  # controller: sets the BESS; reference: the optimum only
         self.round: CentralRound | None = None
         self.live = LiveParameters(self, {"plant_timeout_s": True}, self._retune)
 
@@ -56,28 +65,29 @@ class CentralControllerNode(ManagedNode):
         try:
             cfg = self.live.resolve(load_config(self))
             plant_timeout_s = seconds_parameter(self, "plant_timeout_s", positive=True)
+            reference = choice_parameter(self, "role", ROLES) == REFERENCE
         except ConfigError as err:
             self.get_logger().error(str(err))
             return TransitionCallbackReturn.FAILURE
-        self.round = CentralRound(cfg, Feeder(cfg.buses))
+        self.round = CentralRound(cfg, Feeder(cfg.buses), reference)
         self.round.active = False
         e = self.entities
-        self.pubs = {topics.setpoint(b): e.publisher(Float64MultiArray, topics.setpoint(b), ROUND_QOS)
-                     for b in cfg.bess.nodes}
+        sent = [topics.PERIOD_OPTIMUM] if reference else [topics.setpoint(b) for b in cfg.bess.nodes]
+        self.pubs = {t: e.publisher(Float64MultiArray, t, ROUND_QOS) for t in sent}
         self.diagnostics = DiagnosticsPublisher(self, e)
         e.subscription(Float64MultiArray, topics.GRID_STATE, self._on_state, ROUND_QOS, raw=True)
         self.round.plant_timeout_s = plant_timeout_s
         e.timer(timing.NEIGHBOUR_CHECK_S, self._tick)
         self.rejections = RejectionLog(self)
         try:
-            self.wire = Wire(self, {topics.setpoint(b): [topics.PLANT_NODE] for b in cfg.bess.nodes},
-                             {topics.GRID_STATE: topics.PLANT_NODE})
+            self.wire = Wire(self, {t: [topics.PLANT_NODE] for t in sent}, {topics.GRID_STATE: topics.PLANT_NODE})
         except ConfigError as err:
             self.get_logger().error(str(err))
             self.entities.destroy()
             self.round = None
             return TransitionCallbackReturn.FAILURE
         self.report_authentication(self.wire, "steer this controller")
+        self.get_logger().info(f"configured: role={REFERENCE if reference else CONTROLLER}")
         self.valid_nodes, self.valid_bess = set(range(2, cfg.buses.n_nodes + 1)), set(cfg.bess.nodes)
         return TransitionCallbackReturn.SUCCESS
 
@@ -88,7 +98,7 @@ class CentralControllerNode(ManagedNode):
             self.round.plant_timeout_s = seconds["plant_timeout_s"]
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Answer periods once the plant and the recorder are matched on every setpoint topic."""
+        """Answer periods once the plant and the recorder are matched on every topic it publishes."""
         result = activate_when_matched(self, dict.fromkeys(self.pubs.values(), 1))
         if result == TransitionCallbackReturn.SUCCESS:
             self._run(self.round.activate())

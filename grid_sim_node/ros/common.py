@@ -104,7 +104,7 @@ def declare_number(node: Node, name: str, default: float | int, description: str
 def declare_common(node: Node) -> None:
     """Declare the parameters every node of this project has."""
     node.declare_parameter("config_file", str(DEFAULT_SYSTEM_FILE))
-    node.declare_parameter("authentication", True)  # HMAC tags on every packet that moves a battery
+    node.declare_parameter("authentication", True)  # keyed tags on every packet that moves a battery
     node.declare_parameter("keystore", "")  # directory of the per-node key files (bess_dist_ctrl.keys)
     node.declare_parameter("run_id", "")  # the run the tags are bound to ("" = the keystore's)
     declare_number(node, "diagnostics_period_s", timing.DIAGNOSTICS_PERIOD_S, "wall s between OK diagnostics")
@@ -183,6 +183,14 @@ def integer_parameter(node: Node, name: str, low: int = 0) -> int:
     return value
 
 
+def flag_parameter(node: Node, name: str) -> bool:
+    """A parameter holding true or false; ConfigError otherwise."""
+    value = node.get_parameter(name).value
+    if not isinstance(value, bool):
+        raise ConfigError("parameter", name, f"expected true or false, got {value!r}")
+    return value
+
+
 def choice_parameter(node: Node, name: str, choices: tuple[str, ...]) -> str:
     """A parameter holding one of ``choices``; ConfigError otherwise."""
     value = node.get_parameter(name).value
@@ -209,10 +217,8 @@ class Wire:
         the node whose packets it carries. Topics in neither travel untagged."""
         self.receivers, self.senders = receivers, senders
         self.auth: Authenticator | None = None
-        if node.get_parameter("authentication").value is False:
+        if not flag_parameter(node, "authentication"):
             return
-        if node.get_parameter("authentication").value is not True:
-            raise ConfigError("parameter", "authentication", "expected true or false")
         directory = node.get_parameter("keystore").value
         if not directory:
             raise ConfigError("parameter", "keystore", "expected the keystore directory (python -m "

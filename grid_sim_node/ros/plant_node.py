@@ -27,7 +27,7 @@ from std_msgs.msg import Float64MultiArray
 
 from bess_msgs_py import topics
 from bess_msgs_py.errors import ConfigError, MessageRejected
-from bess_msgs_py.messages import BatteryReading, Setpoint
+from bess_msgs_py.messages import BatteryReading, PeriodOptimum, Setpoint
 from bess_msgs_py.protocol import BESS_MODES, OPTIMISED
 from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE, PLANT_MODELS, PLANT_MODES
 from grid_sim_node.config import SystemConfig
@@ -46,6 +46,7 @@ from grid_sim_node.ros.common import (
     Wire,
     choice_parameter,
     declare_number,
+    flag_parameter,
     integer_parameter,
     load_config,
     run_node,
@@ -81,6 +82,9 @@ class GridSimNode(ManagedNode):
                        "lasts period_s / F steady seconds and closes on time")
         declare_number(self, "resend_after_s", timing.RESEND_AFTER_S,
                        "steady s after which a late round's opening messages go out again (below round_deadline_s)")
+        # every period's grid/state also in distributed mode, for a centralised controller in its reference
+        # role, whose central/period_optimum gives each period summary its gap to the optimum
+        self.declare_parameter("publish_grid_state", False)
         self.round: PlantRound | None = None
         self.active = False
         self.live = LiveParameters(self, {"round_deadline_s": True, "resend_after_s": True}, self._retune)
@@ -98,12 +102,16 @@ class GridSimNode(ManagedNode):
             resend_s = seconds_parameter(self, "resend_after_s", positive=True)
             factor = seconds_parameter(self, "real_time_factor")  # a finite number >= 0 (not seconds, same check)
             _check_resend(resend_s, deadline_s)
+            publish_state = flag_parameter(self, "publish_grid_state")
             # who each tagged packet is for, and whose packets the setpoint topics carry, in this mode
             receivers = ({topics.zone_measurement(b): [topics.zone_node(b)] for b in cfg.bess.nodes}
-                         if mode == DISTRIBUTED else {topics.GRID_STATE: [topics.CENTRAL_NODE]}
-                         if mode == CENTRALIZED else {})
+                         if mode == DISTRIBUTED else {})
             senders = ({topics.setpoint(b): topics.CENTRAL_NODE if mode == CENTRALIZED else topics.zone_node(b)
                         for b in cfg.bess.nodes} if mode != NONE else {})
+            if mode == CENTRALIZED or publish_state:
+                receivers[topics.GRID_STATE] = [topics.CENTRAL_NODE]
+            if publish_state:
+                senders[topics.PERIOD_OPTIMUM] = topics.CENTRAL_NODE
             self.wire = Wire(self, receivers, senders)
             full = cfg.case_periods(case) - first
             if full < 1:
@@ -119,7 +127,8 @@ class GridSimNode(ManagedNode):
         self.n_periods = periods or full
         feeder = Feeder(cfg.buses)
         soc0 = cfg.static.soc_initial if case == "static" else cfg.day_soc_initial
-        settings = PlantRoundSettings.from_config(cfg, mode, self.n_periods, deadline_s, resend_s, factor)
+        settings = PlantRoundSettings.from_config(cfg, mode, self.n_periods, deadline_s, resend_s, factor,
+                                                  publish_state)
         self.round = PlantRound(Plant(cfg, feeder, model, soc0), settings,
                                 lambda t: case_injections(cfg, case, first + t))
         self.neighbour_count = {m.bess_node: len(m.neighbour_zones) for m in build_zone_models(cfg, feeder)}
@@ -134,6 +143,8 @@ class GridSimNode(ManagedNode):
                 self.pubs[topic] = e.publisher(msgtype, topic, ROUND_QOS)
             e.subscription(Float64MultiArray, topics.setpoint(b), lambda msg, b=b: self._on_setpoint(b, msg),
                            ROUND_QOS, raw=True)
+        if publish_state:
+            e.subscription(Float64MultiArray, topics.PERIOD_OPTIMUM, self._on_optimum, ROUND_QOS, raw=True)
         # paced: check often enough that a short period closes near its time (a quarter of it), not 50 ms late
         e.timer(min(timing.DEADLINE_CHECK_S, settings.period_budget_s / 4), self._check_deadline)
         self.rejections = RejectionLog(self)
@@ -178,14 +189,17 @@ class GridSimNode(ManagedNode):
         message published before its subscriber matched is lost to it."""
         rec = int(self.get_parameter("expected_recorders").value)
         controllers = {DISTRIBUTED: 1, CENTRALIZED: 1, NONE: 0}[self.mode]
-        needs = {topics.BUS_VOLTAGE: rec, topics.PERIOD_SUMMARY: rec,
-                 topics.GRID_STATE: rec + int(self.mode == CENTRALIZED)}
+        central = self.mode == CENTRALIZED or self.round.settings.publish_state
+        needs = {topics.BUS_VOLTAGE: rec, topics.PERIOD_SUMMARY: rec, topics.GRID_STATE: rec + int(central)}
         for b in self.cfg.bess.nodes:
             needs[topics.zone_measurement(b)] = rec + int(self.mode == DISTRIBUTED)
             needs[topics.battery_state(b)] = rec
         needs = {t: 1 if topics.is_relayed(self.pubs[t].topic_name) else n for t, n in needs.items()}
         if not all(self.pubs[t].get_subscription_count() >= n for t, n in needs.items()):
             return False
+        if self.round.settings.publish_state and self.count_publishers(
+                self.resolve_topic_name(topics.PERIOD_OPTIMUM)) < 1:
+            return False  # the reference is not up yet: its first periods would have no gap
         for b in self.cfg.bess.nodes if controllers else ():
             sp = self.resolve_topic_name(topics.setpoint(b))
             if self.count_publishers(sp) < 1 or self.count_subscribers(sp) < 1 + rec:
@@ -258,6 +272,18 @@ class GridSimNode(ManagedNode):
         if self.active or sp.iteration == 0:  # a hold is taken at any time after configure
             self._run(self.round.on_setpoint(bess_node, sp, time.monotonic()))
 
+    def _on_optimum(self, msg: bytes) -> None:
+        if self.round is None:
+            return
+        topic = topics.PERIOD_OPTIMUM
+        try:
+            optimum = PeriodOptimum.from_msg(self.wire.check(topic, msg), topic)
+        except MessageRejected as err:
+            self.round.rejected += 1
+            self.rejections(err.topic, err.reason)
+            return
+        self._run(self.round.on_optimum(optimum))
+
     # --- actions -> DDS ----------------------------------------------------------------------------
     def _run(self, actions: list) -> None:
         for action in actions:
@@ -297,8 +323,15 @@ class GridSimNode(ManagedNode):
             "held_units": list(c.held_units),
             "bess_mode": {b: BESS_MODES[m] for b, m in zip(self.cfg.bess.nodes, c.bess_mode, strict=True)},
             "rejected_by_topic": dict(self.rejections.counts), "authentication": self.wire.authenticated,
-            "resent_rounds": self.round.resent_rounds, **self._retune_report(c.period)},
+            "resent_rounds": self.round.resent_rounds, **self._gap_report(c), **self._retune_report(c.period)},
             force=c.last or self.round.retuned_at == c.period)
+
+    def _gap_report(self, c: PeriodClosed) -> dict[str, object]:
+        """The gap to the period's centralised optimum, when a reference runs."""
+        if not self.round.settings.publish_state:
+            return {}
+        return {"objective_gap_pu": c.objective_gap_pu if c.objective_gap_pu is not None else "no optimum in time",
+                "late_optima": self.round.late_optima}
 
     def _retune_report(self, period: int) -> dict[str, object]:
         """The settings in force, in the report of the period a live change took effect in."""
