@@ -6,7 +6,9 @@ distributed case after start-up (period 0 to the end, as the plant measured it),
 24-hour distributed run time, the
 mean wall time of one dual-ascent iteration over DDS (plant -> 7 controllers -> multipliers ->
 setpoints -> plant) minus the in-process time of the same iteration (the DDS round-trip
-overhead), and the 24-hour equivalence with ``runs.run_day`` (max |setpoint difference|).
+overhead), the same day with every controller in one process (``--container``), the floor of the
+bare message pattern (``floor.py``) and the 24-hour equivalence with ``run_day`` (max |setpoint
+difference|).
 
     PYTHONPATH=. .venv/bin/python bench/bench_ros.py [--periods 1440] [--out bags/bench]
 """
@@ -24,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+from floor import floor_iteration_ms
 from ros_helpers import read_bag, ros_env, run_bringup
 
 from bess_dist_ctrl.control.inprocess import run_day, run_static
@@ -103,6 +106,9 @@ def main() -> int:
     for i, (name, extra) in enumerate(order):
         done[name].append(run_bringup(out / f"{name}_{i}", "distributed", case="day", env=env,
                                       extra=["--periods", str(args.periods), *extra], timeout_s=7200))
+    container = run_bringup(out / "day_container", "distributed", case="day", env=env,
+                            extra=["--periods", str(args.periods), "--container"], timeout_s=7200)
+    floor_ms = floor_iteration_ms(env=env)
     day, day_plain = done["day_distributed"][-1], done["day_distributed_no_auth"][-1]
     auth_s = [r["run_s"] for r in done["day_distributed"]]
     plain_s = [r["run_s"] for r in done["day_distributed_no_auth"]]
@@ -120,6 +126,9 @@ def main() -> int:
         "day_periods": day["periods"], "day_distributed_s": round(sum(auth_s) / len(auth_s), 3),
         "day_iterations": day["iterations_total"],
         "day_in_process_s": round(ref_day.seconds, 3),
+        # every zone controller a node of one process (bringup --container), authenticated, same run
+        "day_container_s": container["run_s"], "day_container_cpu_s": cpu_by_role(container["cpu_s"]),
+        "day_container_over_in_process": round(container["run_s"] / ref_day.seconds, 2),
         "day_without_authentication_s": round(sum(plain_s) / len(plain_s), 3),
         "day_order": [name for name, _ in order],
         "day_distributed_runs_s": auth_s, "day_without_authentication_runs_s": plain_s,
@@ -130,6 +139,9 @@ def main() -> int:
         **mac_cost_us(),
         "iteration_ros_ms": round(per_iter_ros_ms, 3), "iteration_in_process_ms": round(per_iter_local_ms, 3),
         "dds_round_trip_ms": round(per_iter_ros_ms - per_iter_local_ms, 3),
+        # the bare message pattern of one iteration (bench/floor.py), this run: what DDS alone costs
+        "floor_iteration_ms": round(floor_ms, 3),
+        "iteration_over_floor_plus_maths": round(per_iter_ros_ms / (floor_ms + per_iter_local_ms), 2),
         "day_max_abs_p_diff_pu": float(np.max(np.abs(p - ref_day.p_pu))),
         "day_max_abs_q_diff_pu": float(np.max(np.abs(q - ref_day.q_pu))),
         "day_iterations_equal": bool(np.array_equal(its, ref_day.iterations)),

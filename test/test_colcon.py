@@ -39,7 +39,8 @@ from grid_sim_node.config import load_system
 
 PACKAGE = "bess_dist_ctrl"
 CONFIG_GLOBS = ("config/*.yaml", "config/*.csv", "config/ros/*.yaml", "config/ros/*.xml")  # what setup.py installs
-EXECUTABLES = ("grid_sim", "bess_ctrl", "central_ctrl", "recorder", "bringup", "compare", "replay", "study")
+EXECUTABLES = ("grid_sim", "bess_ctrl", "bess_ctrl_container", "central_ctrl", "recorder", "bringup", "compare",
+               "replay", "study")
 MANAGED = {"grid_sim": [], "bess_ctrl": ["-p", "bess_node:=9"], "central_ctrl": []}  # executable -> extra args
 RUN_DEPENDENCIES = {"rclpy", "std_msgs", "sensor_msgs", "diagnostic_msgs", "rosgraph_msgs", "lifecycle_msgs",
                     "builtin_interfaces", "rcl_interfaces", "ament_index_python", "python3-numpy", "python3-scipy",

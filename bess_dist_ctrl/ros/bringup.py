@@ -59,6 +59,8 @@ FASTDDS_PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"  # the variable Fast DDS
 RECORDER_NICE = 10
 ZONE_MODULE = "bess_dist_ctrl"  # the documented entry points (python -m ...)
 CENTRAL_MODULE = "bess_dist_ctrl.centralized"
+CONTAINER_MODULE = "bess_dist_ctrl.container"
+CONTAINER_PROCESS = "bess_ctrl_container"  # the process of every zone controller with --container
 RECORDER_MODULE = "bess_dist_ctrl.recorder"
 PLANT_MODULE = "grid_sim_node"
 
@@ -86,8 +88,11 @@ def cpu_seconds(pid: int) -> float | None:
 
 
 def node_command(module: str, name: str, namespace: str, params: dict[str, object], params_file: str) -> list[str]:
-    """The command line of one node process."""
-    cmd = [sys.executable, "-m", module, "--ros-args", "-r", f"__node:={name}"]
+    """The command line of one node process (of a container of nodes, ``name`` being the process's: its nodes
+    keep their own names)."""
+    cmd = [sys.executable, "-m", module, "--ros-args"]
+    if module != CONTAINER_MODULE:
+        cmd += ["-r", f"__node:={name}"]
     if params_file:
         cmd += ["--params-file", str(PARAMS_DIR / params_file)]
     if namespace:
@@ -201,7 +206,10 @@ class Bringup:
             self._spawn(module, name, params, "")
         self._spawn(RECORDER_MODULE, "recorder", {"bag": str(Path(a.bag).resolve())}, "recorder.yaml")
         managed: list[str] = []
-        if a.mode == DISTRIBUTED:
+        if a.mode == DISTRIBUTED and getattr(a, "container", False):
+            self._spawn(CONTAINER_MODULE, CONTAINER_PROCESS, {}, "controller.yaml")
+            managed += [topics.zone_node(b) for b in self.cfg.bess.nodes]
+        elif a.mode == DISTRIBUTED:
             for b in self.cfg.bess.nodes:
                 self._spawn(ZONE_MODULE, f"bess_ctrl_{b}", {"bess_node": b}, "controller.yaml")
                 managed.append(f"bess_ctrl_{b}")
@@ -298,6 +306,11 @@ class Bringup:
         finally:
             node.destroy_client(client)
 
+    def process_of(self, node_name: str) -> str:
+        """The name of the process that runs node ``node_name`` (the container's, for its zone controllers)."""
+        in_container = getattr(self.args, "container", False) and node_name.startswith("bess_ctrl_")
+        return CONTAINER_PROCESS if in_container else node_name
+
     def lifecycle_down(self, node: Node, managed: list[str]) -> list[str]:
         """Deactivate, clean up and shut down every managed node, in reverse order of activation, as a
         lifecycle manager does (a shut-down node's process then exits by itself); the names of those
@@ -310,7 +323,7 @@ class Bringup:
                 State.PRIMARY_STATE_UNCONFIGURED: (Transition.TRANSITION_UNCONFIGURED_SHUTDOWN,)}
         failed = []
         for name in reversed(managed):
-            if name not in alive:
+            if self.process_of(name) not in alive:
                 continue
             try:
                 # from the state it is in (an operator may have deactivated it): a transition that is not
@@ -360,6 +373,8 @@ class Bringup:
             if self.running:  # every node came up: take them down through their lifecycle first
                 failed = self.lifecycle_down(node, managed)
                 going = [n for n in managed if n not in failed]
+                if not any(n.startswith("bess_ctrl_") for n in failed):
+                    going.append(CONTAINER_PROCESS)  # every node of the container is down: it exits by itself
             codes = self.stop(going)
             node.destroy_node()
             if self.keystore is not None:
@@ -437,6 +452,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--first-period", type=int, default=0, help="start at this period of the case (default 0)")
     ap.add_argument("--real-time-factor", type=float, default=0.0, help="0: lock-step, as fast as the rounds go "
                     "(default); F > 0: a period lasts period_s / F wall seconds and closes on time")
+    ap.add_argument("--container", action="store_true",
+                    help="distributed mode: every zone controller as a node of one process on one executor (python "
+                         "-m bess_dist_ctrl.container), as a component container holds them; default: one process "
+                         "per BESS")
     ap.add_argument("--reference", action=argparse.BooleanOptionalAction, default=None,
                     help="distributed mode: also run central_ctrl in its reference role, so every period summary has "
                          "its gap to the centralised optimum (default: on with --real-time-factor, off in lock-step)")
@@ -459,6 +478,8 @@ def check_args(args: argparse.Namespace) -> str | None:
         return f"--first-period must be 0 or more, got {args.first_period}"
     if not (0.0 <= args.real_time_factor < float("inf")):
         return f"--real-time-factor must be a finite number >= 0, got {args.real_time_factor}"
+    if args.container and args.mode != DISTRIBUTED:
+        return f"--container is for --mode {DISTRIBUTED} (its zone controllers are what it holds)"
     if args.reference and args.mode != DISTRIBUTED:
         return f"--reference is for --mode {DISTRIBUTED} (the {args.mode} mode has no gap to measure)"
     if not args.timeout > 0:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import time
 
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
+from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
 from bess_dist_ctrl.control.dual_ascent import ZoneLimits
@@ -60,8 +61,10 @@ from grid_sim_node.zones import build_zone_models
 class ZoneControllerNode(ManagedNode):
     """Managed controller of one BESS zone."""
 
-    def __init__(self, name: str = "bess_ctrl") -> None:
-        super().__init__(name)
+    def __init__(self, name: str = "bess_ctrl", bess_node: int | None = None) -> None:
+        """``bess_node``: set by a container holding several zones (else the ``bess_node`` parameter)."""
+        options = {} if bess_node is None else {"parameter_overrides": [Parameter("bess_node", value=bess_node)]}
+        super().__init__(name, **options)
         declare_number(self, "bess_node", 0, "node number of this controller's BESS (required)")
         self.declare_parameter("mode", DISTRIBUTED)
         declare_number(self, "neighbour_timeout_s", timing.NEIGHBOUR_TIMEOUT_S,

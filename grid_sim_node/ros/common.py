@@ -57,8 +57,9 @@ class ManagedNode(LifecycleNode):
     and every publisher, subscription and timer (in ``self.entities``); cleanup destroys exactly those,
     so configure can run again; shutdown does the same from any state, after ``last_words()``."""
 
-    def __init__(self, name: str) -> None:
-        super().__init__(name)
+    def __init__(self, name: str, **node_options: object) -> None:
+        """``node_options``: rclpy Node options such as ``parameter_overrides`` (a node of a container)."""
+        super().__init__(name, **node_options)
         declare_common(self)
         self.entities = Entities(self)
         self.round: object | None = None
@@ -404,7 +405,14 @@ def flush_publishers(node: Node, timeout_s: float = timing.FLUSH_TIMEOUT_S) -> b
 
 def run_node(factory: Callable[[], Node]) -> int:
     """Spin a node until SIGINT/SIGTERM (or, for a managed node, its lifecycle shutdown); destroy it
-    cleanly; return a process exit code.
+    cleanly; return a process exit code (:func:`run_nodes` of one node)."""
+    return run_nodes([factory])
+
+
+def run_nodes(factories: list[Callable[[], Node]]) -> int:
+    """Spin the nodes the factories make on one executor until SIGINT/SIGTERM (or, for managed nodes, until
+    every one of them has been shut down through its lifecycle); destroy them cleanly, last made first;
+    return a process exit code.
 
     The executor spins inside rclpy (``spin_until_future_complete``), not in a Python loop of
     ``spin_once`` calls: with the events executor that halves the CPU of every message received
@@ -417,18 +425,20 @@ def run_node(factory: Callable[[], Node]) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    node = None
+    nodes: list[Node] = []
     try:
-        node = factory()
         executor = _FastExecutor()
-        executor.add_node(node)
+        for factory in factories:
+            nodes.append(factory())
+            executor.add_node(nodes[-1])
         stopped = Future()
 
         def _poll_stop() -> None:
-            if (stop.is_set() or getattr(node, "finalized", False) or not rclpy.ok()) and not stopped.done():
+            done = stop.is_set() or all(getattr(n, "finalized", False) for n in nodes) or not rclpy.ok()
+            if done and not stopped.done():
                 stopped.set_result(True)
 
-        node.create_timer(timing.STOP_POLL_S, _poll_stop, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        nodes[0].create_timer(timing.STOP_POLL_S, _poll_stop, clock=Clock(clock_type=ClockType.STEADY_TIME))
         while rclpy.ok() and not stopped.done():
             executor.spin_until_future_complete(stopped, timeout_sec=1.0)
     except ExternalShutdownException:
@@ -437,7 +447,7 @@ def run_node(factory: Callable[[], Node]) -> int:
         print(f"configuration error: {err}", file=sys.stderr)
         return 2
     finally:
-        if node is not None:
+        for node in reversed(nodes):
             closer = getattr(node, "close", None)
             if closer is not None:
                 closer()
