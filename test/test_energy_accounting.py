@@ -68,3 +68,29 @@ def test_stressed_static_study_holds_the_upper_limit(cfg):
     assert abs(out["centralized"]["vmax_pu"] - cfg.v_upper_pu) < 1e-9  # binding, not merely below
     assert abs(out["distributed"]["vmax_pu"] - cfg.v_upper_pu) < 10 * cfg.control.stop_voltage_change_pu
     assert out["distributed"]["max_setpoint_gap_pu"] < 10 * cfg.control.stop_primal_residual_pu
+
+
+def test_k_sweep_trades_loss_for_terminal_energy(cfg):
+    """The SoC weight K moves the day from a full discharge (the config's K: every battery ends at its
+    floor) to nearly equal terminal energy (a large K holds the SoC at its reference, here the start):
+    the batteries deliver less, end nearer the start and the loss rises towards the no-BESS day."""
+    from bess_dist_ctrl.studies.study import k_sweep_study
+
+    out = k_sweep_study(cfg, "lindistflow", [cfg.soc_weight_k, 30.0, 3000.0])
+    rows = out["k_sweep"]
+    start = np.array(rows[0]["soc_start"])
+    energy = [r["bess_net_energy_mwh"] for r in rows]
+    end_gap = [float(np.abs(np.array(r["soc_end"]) - start).max()) for r in rows]
+    loss = [r["energy_loss_physical_mwh"] for r in rows]
+    assert energy[0] > energy[1] > energy[2] and end_gap[0] > end_gap[1] > end_gap[2]
+    assert np.allclose(rows[0]["soc_end"], cfg.bess.soc_min)  # the config's K: every battery empties
+    assert abs(energy[2]) < 0.05 and end_gap[2] < 0.01  # about equal terminal energy
+    assert loss[0] < loss[1] < loss[2] < out["no_bess"]["energy_loss_physical_mwh"]
+    for r in rows:
+        assert r["overvoltage_minutes"] == 0.0 and r["undervoltage_minutes"] == 0.0
+
+
+def test_k_sweep_refuses_a_negative_weight():
+    done = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.study", "day", "--k-sweep", "0.6", "-1", "--json"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "cost.soc_weight_k" in done.stderr, done.stderr

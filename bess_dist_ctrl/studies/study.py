@@ -27,7 +27,7 @@ import numpy as np
 
 from bess_dist_ctrl.control.inprocess import AGENTS, KERNELS, DayRun, PeriodOutcome, run_day, run_static
 from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE, PAPER_EXACT, PLANT_MODELS
-from grid_sim_node.config import ConfigError, SystemConfig, load_system, stressed_variant
+from grid_sim_node.config import ConfigError, SystemConfig, load_system, retuned, stressed_variant
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.limits import outside_band, over_voltage, under_voltage
 from grid_sim_node.numbering import reduced_index
@@ -142,6 +142,22 @@ def day_study(cfg: SystemConfig, plant_model: str, out: Path | None = None, prog
     return summary
 
 
+def k_sweep_study(cfg: SystemConfig, plant_model: str, weights: list[float], periods: int | None = None,
+                  kernel: str = AGENTS) -> dict[str, Any]:
+    """The day for each SoC weight K in ``weights`` (centralised: the optimum the distributed mode reaches),
+    beside the day without BESS: loss against the energy the batteries delivered and their end-of-day SoC."""
+    if not weights or any(not (k >= 0.0 and np.isfinite(k)) for k in weights):
+        raise ConfigError("--k-sweep", "cost.soc_weight_k", f"expected finite weights >= 0, got {weights}")
+    no_bess = run_day(cfg, NONE, plant_model, periods=periods, kernel=kernel)
+    rows = []
+    for k in weights:
+        run = run_day(retuned(cfg, {"soc_weight_k": k}), CENTRALIZED, plant_model, periods=periods, kernel=kernel)
+        entry = _day_entry(cfg, run)
+        rows.append({"soc_weight_k": k, **entry, "soc_end_mean": float(np.mean(entry["soc_end"]))})
+    return {"case": "day", "plant": plant_model, "periods": len(no_bess.v_max_pu), "mode": CENTRALIZED,
+            "soc_reference": cfg.bess.soc_reference.tolist(), "no_bess": _day_entry(cfg, no_bess), "k_sweep": rows}
+
+
 def _write_day_csv(cfg: SystemConfig, run: DayRun, path: Path) -> None:
     nodes = cfg.bess.nodes
     head = ["minute", "v_max_pu", "v_min_pu", "loss_eq13_pu", "loss_physical_pu", "regulation_cost_pu", "iterations"]
@@ -171,6 +187,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="directory for CSV time series")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--periods", type=int, default=None, help="day: only the first N control periods")
+    parser.add_argument("--k-sweep", type=float, nargs="+", default=None, metavar="K",
+                        help="day: instead of the three modes, the centralised day for each SoC weight K (loss "
+                             "against the batteries' net energy and end-of-day SoC), beside the day without BESS")
     parser.add_argument("--kernel", choices=KERNELS, default=AGENTS,
                         help="batched: the zone agents stepped together over flat arrays (same results to rounding)")
     args = parser.parse_args(argv)
@@ -181,8 +200,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.variant == "stressed":
         cfg = stressed_variant(cfg)
+    if args.k_sweep is not None and args.case != "day":
+        print("error: --k-sweep is a day study", file=sys.stderr)
+        return 2
     if args.case == "static":
         summary = static_study(cfg, args.plant, args.out, kernel=args.kernel)
+    elif args.k_sweep is not None:
+        try:
+            summary = k_sweep_study(cfg, args.plant, args.k_sweep, args.periods, args.kernel)
+        except ConfigError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
     else:
         summary = day_study(cfg, args.plant, args.out, progress=not args.quiet, periods=args.periods,
                             kernel=args.kernel)
