@@ -6,7 +6,8 @@ object with, per factor: the wall time of the case, iterations per period (mean,
 periods that converged before their time was up, the energy lost (loss_physical, MWh), minutes above
 1.05 p.u., the largest difference of the applied setpoints from the lock-step run (p.u.), and the gap
 to the centralised optimum (every run has the reference central_ctrl, ``--reference``): the periods whose
-optimum came in time, the summed gap over the summed optimum objective and the largest gap (p.u.).
+optimum came in time, the mean and largest gap (p.u.) and the summed gap over the summed optimum objective
+(``bringup.gap_report``).
 
     PYTHONPATH=. .venv/bin/python bench/bench_realtime.py [--factors 0 6000 600 60] [--periods 60]
 """
@@ -25,6 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
 from ros_helpers import read_bag, ros_env, run_bringup
 
+from bess_dist_ctrl.ros.bringup import gap_report
 from bess_msgs_py.messages import PeriodSummary
 from grid_sim_node.config import load_system
 from grid_sim_node.limits import over_voltage
@@ -54,7 +56,6 @@ def main() -> int:
         if reference is None:
             reference = (p, q)
         its = np.array([x.iterations for x in s])
-        with_optimum = [x for x in s if x.objective_gap_pu is not None]
         rows.append({
             "real_time_factor": factor, "periods": len(s), "run_s": run["run_s"],
             "period_wall_s": cfg.control.period_s / factor if factor else None,
@@ -66,10 +67,7 @@ def main() -> int:
                                          * cfg.control.period_s / 60.0),
             "max_setpoint_diff_from_lockstep_pu": float(max(np.abs(p - reference[0]).max(),
                                                             np.abs(q - reference[1]).max())),
-            "periods_with_optimum": len(with_optimum),
-            "objective_gap_relative": (sum(x.objective_gap_pu for x in with_optimum)
-                                       / sum(x.optimum_objective_pu for x in with_optimum)) if with_optimum else None,
-            "objective_gap_max_pu": max((x.objective_gap_pu for x in with_optimum), default=None),
+            **gap_report(s),
         })
     print(json.dumps({"first_period": args.first_period, "periods": args.periods, "runs": rows}))
     shutil.rmtree(out)

@@ -380,11 +380,7 @@ class Bringup:
             if self.keystore is not None:
                 shutil.rmtree(self.keystore, ignore_errors=True)
         iterations = [self.summaries[t].iterations for t in sorted(self.summaries)]
-        gaps = [g for t in sorted(self.summaries) if (g := self.summaries[t].objective_gap_pu) is not None]
-        optima = [o for t in sorted(self.summaries) if (o := self.summaries[t].optimum_objective_pu) is not None]
-        gap = ({"reference_periods": len(gaps), "objective_gap_pu_mean": sum(gaps) / len(gaps),
-                "objective_gap_pu_max": max(gaps), "objective_gap_relative": sum(gaps) / sum(optima)}
-               if gaps and sum(optima) > 0 else {"reference_periods": len(gaps)} if with_reference(self.args) else {})
+        gap = gap_report(list(self.summaries.values())) if with_reference(self.args) else {}
         return {"mode": self.args.mode, "case": self.args.case, "namespace": self.ns, "bag": str(self.args.bag),
                 "authentication": self.args.authentication,
                 "periods": len(self.summaries), "iterations_total": int(sum(iterations)),
@@ -423,6 +419,18 @@ class Bringup:
                     proc.kill()
                     codes[name] = proc.wait()
         return codes
+
+
+def gap_report(summaries: list[PeriodSummary]) -> dict[str, object]:
+    """The periods whose summary has the gap to the centralised optimum, and the gap's mean, largest (p.u.) and
+    sum over the summed optimum objective."""
+    scored = [s for s in summaries if s.objective_gap_pu is not None and s.optimum_objective_pu is not None]
+    report: dict[str, object] = {"reference_periods": len(scored)}
+    if scored:
+        gaps = [s.objective_gap_pu for s in scored]
+        report.update(objective_gap_pu_mean=sum(gaps) / len(gaps), objective_gap_pu_max=max(gaps),
+                      objective_gap_relative=sum(gaps) / sum(s.optimum_objective_pu for s in scored))
+    return report
 
 
 def with_reference(args: argparse.Namespace) -> bool:

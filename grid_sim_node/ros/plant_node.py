@@ -259,30 +259,27 @@ class GridSimNode(ManagedNode):
         if self.active and self.round is not None:
             self._run(self.round.on_tick(time.monotonic()))
 
-    def _on_setpoint(self, bess_node: int, msg: bytes) -> None:
+    def _receive(self, topic: str, msg: bytes, kind: type) -> object | None:
+        """The packet checked on the wire and decoded as ``kind``; None if there is no round machine or it was
+        rejected (then counted and logged)."""
         if self.round is None:
-            return
-        topic = topics.setpoint(bess_node)
+            return None
         try:
-            sp = Setpoint.from_msg(self.wire.check(topic, msg), topic)
+            return kind.from_msg(self.wire.check(topic, msg), topic)
         except MessageRejected as err:
             self.round.rejected += 1
             self.rejections(err.topic, err.reason)
-            return
-        if self.active or sp.iteration == 0:  # a hold is taken at any time after configure
+            return None
+
+    def _on_setpoint(self, bess_node: int, msg: bytes) -> None:
+        sp = self._receive(topics.setpoint(bess_node), msg, Setpoint)
+        if sp is not None and (self.active or sp.iteration == 0):  # a hold is taken at any time after configure
             self._run(self.round.on_setpoint(bess_node, sp, time.monotonic()))
 
     def _on_optimum(self, msg: bytes) -> None:
-        if self.round is None:
-            return
-        topic = topics.PERIOD_OPTIMUM
-        try:
-            optimum = PeriodOptimum.from_msg(self.wire.check(topic, msg), topic)
-        except MessageRejected as err:
-            self.round.rejected += 1
-            self.rejections(err.topic, err.reason)
-            return
-        self._run(self.round.on_optimum(optimum))
+        optimum = self._receive(topics.PERIOD_OPTIMUM, msg, PeriodOptimum)
+        if optimum is not None:
+            self._run(self.round.on_optimum(optimum))
 
     # --- actions -> DDS ----------------------------------------------------------------------------
     def _run(self, actions: list) -> None:
