@@ -92,6 +92,13 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
     return colcon_build(tmp_path_factory.mktemp("colcon_ws"))
 
 
+def run_probe(code: str, env: dict[str, str], cwd: Path) -> dict:
+    """What a Python snippet printed as JSON, run in ``env`` from ``cwd`` (where an install finds its code)."""
+    done = subprocess.run([sys.executable, "-c", code], env=env, cwd=cwd, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout)
+
+
 def ros2_run_path(package: str, executable: str) -> Path:
     """What ``ros2 run <package> <executable>`` runs (ros2run's get_executable_path): the one executable file
     of that name under ``lib/<package>/`` of the package's prefix in the ament index (``AMENT_PREFIX_PATH``)."""
@@ -141,10 +148,7 @@ def test_installed_code_needs_no_checkout(workspace: Workspace, tmp_path: Path) 
              "bess_dist_ctrl.ros.bringup as b; print(json.dumps({'modules': [m.__file__ for m in "
              "(bess_dist_ctrl, bess_msgs_py, grid_sim_node)], 'config': str(c.CONFIG_DIR), "
              "'system': str(c.DEFAULT_SYSTEM_FILE), 'params': str(b.PARAMS_DIR), 'root': str(b.ROOT)}))")
-    done = subprocess.run([sys.executable, "-c", probe], env=workspace.env, cwd=tmp_path, capture_output=True,
-                          text=True, timeout=60)
-    assert done.returncode == 0, done.stderr[-3000:]
-    where = json.loads(done.stdout)
+    where = run_probe(probe, workspace.env, tmp_path)
     share = workspace.install / PACKAGE / "share" / PACKAGE
     site = Path(where["root"])
     assert site.is_relative_to(workspace.install) and site.name == "site-packages"
@@ -235,10 +239,7 @@ def test_symlink_install_runs_the_checkout(tmp_path_factory: pytest.TempPathFact
     probe = ("import json, os, bess_dist_ctrl, bess_msgs_py, grid_sim_node, grid_sim_node.config as c; "
              "print(json.dumps({'modules': [os.path.realpath(m.__file__) for m in "
              "(bess_dist_ctrl, bess_msgs_py, grid_sim_node)], 'config': os.path.realpath(c.CONFIG_DIR)}))")
-    done = subprocess.run([sys.executable, "-c", probe], env=ws.env, cwd=tmp_path, capture_output=True,
-                          text=True, timeout=60)
-    assert done.returncode == 0, done.stderr[-3000:]
-    where = json.loads(done.stdout)
+    where = run_probe(probe, ws.env, tmp_path)
     assert all(Path(m).is_relative_to(ROOT) for m in where["modules"]) and Path(where["config"]) == ROOT / "config"
     done = subprocess.run([str(lib / "study"), "static", "--json"], env=ws.env, cwd=tmp_path, capture_output=True,
                           text=True, timeout=120)
