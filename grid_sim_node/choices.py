@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from grid_sim_node.config import ConfigError, SystemConfig, stressed_variant
 from grid_sim_node.powerflow import SOLVERS
 
 STATIC = "static"
@@ -22,3 +23,14 @@ PLANT_MODELS = tuple(SOLVERS)  # lindistflow, distflow
 def plant_mode(study_mode: str) -> str:
     """The plant's round mode of a study mode (both zone step rules answer distributed rounds)."""
     return DISTRIBUTED if study_mode in ZONE_MODES else study_mode
+
+AS_CONFIGURED = "config"
+STRESSED = "stressed"
+VARIANTS = (AS_CONFIGURED, STRESSED)  # the system file as it is; every PV at cases.stressed.pv_scale x its rating
+
+
+def with_variant(cfg: SystemConfig, variant: str, where: str = "variant") -> SystemConfig:
+    """``cfg`` as the variant ``variant`` has it (ConfigError naming ``where`` for an unknown one)."""
+    if variant not in VARIANTS:
+        raise ConfigError(where, "variant", f"expected one of {VARIANTS}, got {variant!r}")
+    return stressed_variant(cfg) if variant == STRESSED else cfg

@@ -16,7 +16,7 @@ from ros_helpers import ROOT, Probe, read_bag, ros_env, run_bringup, start_bring
 from bess_dist_ctrl.control.inprocess import run_day, run_static
 from bess_msgs_py.messages import PeriodSummary, Setpoint
 from grid_sim_node.battery import active_power_bounds
-from grid_sim_node.config import load_system
+from grid_sim_node.config import load_system, stressed_variant
 
 TOL = 1e-9
 
@@ -256,3 +256,17 @@ def test_none_mode_runs_the_whole_day_and_records_every_period(cfg, tmp_path):
     ref = run_day(cfg, "none")
     np.testing.assert_allclose([s.v_max_pu for s in sorted(summaries, key=lambda s: s.period)], ref.v_max_pu,
                                atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["distributed", "centralized"])
+def test_stressed_static_case_over_ros_holds_the_upper_limit(cfg, tmp_path, mode):
+    """bringup --variant stressed: the plant's PV at cases.stressed.pv_scale times its rating, where the upper
+    limit binds; the bag equals the in-process study of the stressed variant, and V max sits at 1.05 p.u."""
+    stressed = stressed_variant(cfg)
+    bag = tmp_path / f"stressed_static_{mode}"
+    summary = run_bringup(bag, mode, extra=["--variant", "stressed"])
+    assert summary["periods"] == 1 and set(summary["exit_codes"].values()) == {0}, summary
+    check_static_bag(stressed, bag, mode)
+    (msg,) = read_bag(bag)["/grid/period_summary"]
+    v_max = PeriodSummary.from_msg(msg, "bag").v_max_pu
+    assert cfg.v_upper_pu - 1e-4 < v_max < cfg.v_upper_pu + 1e-4  # binding, to the distributed stop tolerance

@@ -47,7 +47,7 @@ from bess_dist_ctrl.ros.keys import create as create_keys
 from bess_msgs_py import topics
 from bess_msgs_py.errors import BessError, LaunchError
 from bess_msgs_py.messages import PeriodSummary
-from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, PLANT_MODELS, PLANT_MODES
+from grid_sim_node.choices import AS_CONFIGURED, CASES, CENTRALIZED, DISTRIBUTED, PLANT_MODELS, PLANT_MODES, VARIANTS
 from grid_sim_node.config import CONFIG_DIR, DEFAULT_SYSTEM_FILE, load_system
 from grid_sim_node.ros import timing
 from grid_sim_node.ros.common import ROUND_QOS
@@ -221,7 +221,8 @@ class Bringup:
         self._spawn(PLANT_MODULE, "grid_sim", {"case": a.case, "mode": a.mode, "plant_model": a.plant,
                                                   "periods": a.periods, "first_period": a.first_period,
                                                   "real_time_factor": a.real_time_factor,
-                                                  "publish_grid_state": str(reference).lower()},
+                                                  "publish_grid_state": str(reference).lower(),
+                                                  "variant": getattr(a, "variant", AS_CONFIGURED)},
                     "grid_sim.yaml")
         managed.append("grid_sim")
         return managed
@@ -456,6 +457,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--namespace", default="", help="ROS namespace of the whole feeder, e.g. /feeder_a")
     ap.add_argument("--plant", choices=PLANT_MODELS, default="lindistflow",
                     help="the plant's power flow (default lindistflow)")
+    ap.add_argument("--variant", choices=VARIANTS, default=AS_CONFIGURED,
+                    help="stressed: every PV at cases.stressed.pv_scale times its rating (the upper voltage limit "
+                         "binds around noon); default: the system file as it is")
     ap.add_argument("--periods", type=int, default=0, help="run only N periods (0 = the rest of the case)")
     ap.add_argument("--first-period", type=int, default=0, help="start at this period of the case (default 0)")
     ap.add_argument("--real-time-factor", type=float, default=0.0, help="0: lock-step, as fast as the rounds go "

@@ -5,7 +5,9 @@
    binding around noon; ``out/stressed_*_summary.json``);
 2. the static and the 24-hour case over ROS 2 for distributed, centralised and no-BESS control,
    each recorded to ``bags/<case>_<mode>/`` by ``bess_dist_ctrl.bringup``;
-3. ``bess_dist_ctrl.compare`` over those bags: ``out/report/report.html``.
+3. ``bess_dist_ctrl.compare`` over those bags: ``out/report/report.html``;
+4. the same six runs of the stressed variant (``bags/stressed_<case>_<mode>/``) and their report,
+   ``out/report_stressed/report.html``, where Figs. 5 and 7 show the controllers holding 1.05 p.u.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from pathlib import Path
 
 from bess_dist_ctrl.analysis.progress import PERIOD_PROGRESS
 from bess_dist_ctrl.studies.study import DAY_MODES, STATIC_MODES, day_study, static_study
-from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE
+from grid_sim_node.choices import AS_CONFIGURED, CASES, CENTRALIZED, DISTRIBUTED, NONE, STRESSED
 from grid_sim_node.config import CONFIG_DIR, SystemConfig, load_system, stressed_variant
 
 ROOT = CONFIG_DIR.parent  # the checkout: bags/ and out/ live here
@@ -50,30 +52,40 @@ def main() -> int:
     out.mkdir(exist_ok=True)
     _in_process(cfg, out, "", "")
     _in_process(stressed_variant(cfg), out, "stressed_", f" (stressed: PV at {cfg.stressed_pv_scale:g} x its rating)")
-    bags = []
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
+    for prefix, variant, report in (("", AS_CONFIGURED, "report"), ("stressed_", STRESSED, "report_stressed")):
+        code = _ros_runs_and_report(prefix, variant, logs, out / report)
+        if code != 0:
+            return code
+    print("make report-check renders the report in headless Chromium and checks it (the stressed one: make "
+          "report-check REPORT_DIR=out/report_stressed REPORT_BAGS=\"$(ls -d bags/stressed_*/)\")")
+    return 0
+
+
+def _ros_runs_and_report(prefix: str, variant: str, logs: Path, report: Path) -> int:
+    """Both cases over ROS 2 in every mode for ``variant`` into ``bags/<prefix><case>_<mode>``, then their
+    report; a process exit code."""
+    bags = []
     for case in CASES:
         for mode in (DISTRIBUTED, CENTRALIZED, NONE):
-            bag = ROOT / "bags" / f"{case}_{mode}"
-            log = logs / f"{case}_{mode}.log"
-            print(f"== ROS 2 run: {case} / {mode} -> {bag.relative_to(ROOT)} (node logs: {log.relative_to(ROOT)})",
-                  flush=True)
+            bag = ROOT / "bags" / f"{prefix}{case}_{mode}"
+            log = logs / f"{prefix}{case}_{mode}.log"
+            print(f"== ROS 2 run: {case} / {mode} ({variant}) -> {bag.relative_to(ROOT)} "
+                  f"(node logs: {log.relative_to(ROOT)})", flush=True)
             cmd = [sys.executable, "-m", "bess_dist_ctrl.bringup", "--mode", mode, "--case", case,
-                   "--bag", str(bag), "--overwrite"]
+                   "--variant", variant, "--bag", str(bag), "--overwrite"]
             code, summary = _bringup(cmd, log)
             if code != 0:
                 print(f"bringup failed for {case}/{mode} (exit {code}); see {log}", file=sys.stderr)
                 return code
             print("  " + summary)
             bags.append(str(bag))
-    report = out / "report"
-    print("== comparison from the bags", flush=True)
+    print(f"== comparison from the bags ({variant})", flush=True)
     done = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.compare", *bags, "--out", str(report)], cwd=ROOT)
-    if done.returncode != 0:
-        return done.returncode
-    print(f"report: {report / 'report.html'} (make report-check renders it in headless Chromium and checks it)")
-    return 0
+    if done.returncode == 0:
+        print(f"report: {report / 'report.html'}")
+    return done.returncode
 
 
 def _bringup(cmd: list[str], log: Path) -> tuple[int, str]:

@@ -26,8 +26,17 @@ from typing import Any
 import numpy as np
 
 from bess_dist_ctrl.control.inprocess import AGENTS, KERNELS, DayRun, PeriodOutcome, run_day, run_static
-from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE, PAPER_EXACT, PLANT_MODELS
-from grid_sim_node.config import ConfigError, SystemConfig, load_system, retuned, stressed_variant
+from grid_sim_node.choices import (
+    CASES,
+    CENTRALIZED,
+    DISTRIBUTED,
+    NONE,
+    PAPER_EXACT,
+    PLANT_MODELS,
+    VARIANTS,
+    with_variant,
+)
+from grid_sim_node.config import ConfigError, SystemConfig, load_system, retuned
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.limits import outside_band, over_voltage, under_voltage
 from grid_sim_node.numbering import reduced_index
@@ -43,7 +52,6 @@ def _violation_fraction(cfg: SystemConfig, voltage: np.ndarray) -> float:
     return float(outside_band(voltage, cfg.v_lower_pu, cfg.v_upper_pu).mean())
 
 
-VARIANTS = ("config", "stressed")
 
 
 def _distflow_loss(cfg: SystemConfig, feeder: Feeder, outcome: PeriodOutcome) -> float:
@@ -198,8 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    if args.variant == "stressed":
-        cfg = stressed_variant(cfg)
+    cfg = with_variant(cfg, args.variant)
     if args.k_sweep is not None and args.case != "day":
         print("error: --k-sweep is a day study", file=sys.stderr)
         return 2

@@ -29,7 +29,17 @@ from bess_msgs_py import topics
 from bess_msgs_py.errors import ConfigError, MessageRejected
 from bess_msgs_py.messages import BatteryReading, PeriodOptimum, Setpoint
 from bess_msgs_py.protocol import BESS_MODES, OPTIMISED
-from grid_sim_node.choices import CASES, CENTRALIZED, DISTRIBUTED, NONE, PLANT_MODELS, PLANT_MODES
+from grid_sim_node.choices import (
+    AS_CONFIGURED,
+    CASES,
+    CENTRALIZED,
+    DISTRIBUTED,
+    NONE,
+    PLANT_MODELS,
+    PLANT_MODES,
+    VARIANTS,
+    with_variant,
+)
 from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.plant import Plant
@@ -85,6 +95,7 @@ class GridSimNode(ManagedNode):
         # every period's grid/state also in distributed mode, for a centralised controller in its reference
         # role, whose central/period_optimum gives each period summary its gap to the optimum
         self.declare_parameter("publish_grid_state", False)
+        self.declare_parameter("variant", AS_CONFIGURED)  # stressed: every PV at cases.stressed.pv_scale x rating
         self.round: PlantRound | None = None
         self.active = False
         self.live = LiveParameters(self, {"round_deadline_s": True, "resend_after_s": True}, self._retune)
@@ -92,7 +103,8 @@ class GridSimNode(ManagedNode):
     # --- lifecycle ---------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
-            cfg = self.live.resolve(load_config(self))
+            cfg = with_variant(self.live.resolve(load_config(self)), choice_parameter(self, "variant", VARIANTS),
+                               "parameter")
             case = choice_parameter(self, "case", CASES)
             mode = choice_parameter(self, "mode", PLANT_MODES)
             model = choice_parameter(self, "plant_model", PLANT_MODELS)
