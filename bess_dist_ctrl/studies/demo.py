@@ -59,7 +59,7 @@ def main() -> int:
         if code != 0:
             return code
     print("make report-check renders the report in headless Chromium and checks it (the stressed one: make "
-          "report-check REPORT_DIR=out/report_stressed REPORT_BAGS=\"$(ls -d bags/stressed_*/)\")")
+          "report-check REPORT_DIR=out/report_stressed REPORT_BAGS=\"$(echo bags/stressed_*/)\")")
     return 0
 
 
