@@ -206,7 +206,7 @@ class Bringup:
             self._spawn(module, name, params, "")
         self._spawn(RECORDER_MODULE, "recorder", {"bag": str(Path(a.bag).resolve())}, "recorder.yaml")
         managed: list[str] = []
-        if a.mode == DISTRIBUTED and getattr(a, "container", False):
+        if a.mode == DISTRIBUTED and a.container:
             self._spawn(CONTAINER_MODULE, CONTAINER_PROCESS, {}, "controller.yaml")
             managed += [topics.zone_node(b) for b in self.cfg.bess.nodes]
         elif a.mode == DISTRIBUTED:
@@ -222,7 +222,7 @@ class Bringup:
                                                   "periods": a.periods, "first_period": a.first_period,
                                                   "real_time_factor": a.real_time_factor,
                                                   "publish_grid_state": str(reference).lower(),
-                                                  "variant": getattr(a, "variant", AS_CONFIGURED)},
+                                                  "variant": a.variant},
                     "grid_sim.yaml")
         managed.append("grid_sim")
         return managed
@@ -309,7 +309,7 @@ class Bringup:
 
     def process_of(self, node_name: str) -> str:
         """The name of the process that runs node ``node_name`` (the container's, for its zone controllers)."""
-        in_container = getattr(self.args, "container", False) and node_name.startswith("bess_ctrl_")
+        in_container = self.args.container and node_name.startswith("bess_ctrl_")
         return CONTAINER_PROCESS if in_container else node_name
 
     def lifecycle_down(self, node: Node, managed: list[str]) -> list[str]:
@@ -373,9 +373,8 @@ class Bringup:
             self.stopping = True
             if self.running:  # every node came up: take them down through their lifecycle first
                 failed = self.lifecycle_down(node, managed)
-                going = [n for n in managed if n not in failed]
-                if not any(n.startswith("bess_ctrl_") for n in failed):
-                    going.append(CONTAINER_PROCESS)  # every node of the container is down: it exits by itself
+                # a process exits by itself once every node it runs went down (a container: all seven)
+                going = sorted({self.process_of(n) for n in managed} - {self.process_of(n) for n in failed})
             codes = self.stop(going)
             node.destroy_node()
             if self.keystore is not None:
@@ -438,7 +437,7 @@ def with_reference(args: argparse.Namespace) -> bool:
     """Whether the run has a reference central_ctrl: as asked, else in a real-time distributed run."""
     if args.mode != DISTRIBUTED:
         return False
-    return args.real_time_factor > 0 if getattr(args, "reference", None) is None else bool(args.reference)
+    return args.real_time_factor > 0 if args.reference is None else bool(args.reference)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

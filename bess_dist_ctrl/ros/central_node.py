@@ -22,7 +22,7 @@ from std_msgs.msg import Float64MultiArray
 
 from bess_dist_ctrl.control.rounds import CentralReport, CentralRound, PlantLost
 from bess_msgs_py import topics
-from bess_msgs_py.errors import ConfigError, MessageRejected
+from bess_msgs_py.errors import ConfigError
 from bess_msgs_py.messages import GridState
 from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
@@ -112,14 +112,9 @@ class CentralControllerNode(ManagedNode):
     def _on_state(self, msg: bytes) -> None:
         if self.round is None or not self.round.active:
             return
-        try:
-            st = GridState.from_msg(self.wire.check(topics.GRID_STATE, msg), topics.GRID_STATE, self.valid_nodes,
-                                    self.valid_bess)
-        except MessageRejected as err:
-            self.round.rejected += 1
-            self.rejections(err.topic, err.reason)
-            return
-        self._run(self.round.on_state(st, time.monotonic()))
+        st = self.receive(topics.GRID_STATE, msg, GridState, self.valid_nodes, self.valid_bess)
+        if st is not None:
+            self._run(self.round.on_state(st, time.monotonic()))
 
     def _tick(self) -> None:
         """Deadline checks; a tick the executor still delivers after cleanup destroyed the timer finds no

@@ -22,15 +22,7 @@ from bess_dist_ctrl.ros.zone_node import ZoneControllerNode
 from bess_msgs_py import topics
 from bess_msgs_py.errors import BessError
 from grid_sim_node.config import DEFAULT_SYSTEM_FILE, load_system
-from grid_sim_node.ros.common import run_nodes
-
-
-def config_file_argument(argv: list[str]) -> str:
-    """The ``config_file`` among the ROS arguments (``-p config_file:=PATH``), else the default system file."""
-    for i, arg in enumerate(argv[:-1]):
-        if arg in ("-p", "--param") and argv[i + 1].startswith("config_file:="):
-            return argv[i + 1].split(":=", 1)[1]
-    return str(DEFAULT_SYSTEM_FILE)
+from grid_sim_node.ros.common import param_arguments, run_nodes
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the BESS whose controllers this process runs (default: every BESS of config_file)")
     args = ap.parse_args(remove_ros_args(argv)[1:])
     try:
-        feeder_bess = list(load_system(config_file_argument(argv)).bess.nodes)
+        system_file = next(iter(param_arguments(argv, "config_file")), DEFAULT_SYSTEM_FILE)
+        feeder_bess = list(load_system(system_file).bess.nodes)
     except BessError as err:
         print(f"container: {err}", file=sys.stderr)
         return 2

@@ -51,6 +51,7 @@ from grid_sim_node.ros.common import (
     declare_number,
     integer_parameter,
     load_config,
+    param_arguments,
     run_node,
     seconds_parameter,
 )
@@ -160,29 +161,19 @@ class ZoneControllerNode(ManagedNode):
     def _on_measurement(self, msg: bytes) -> None:
         if self.round is None or not self.round.active:
             return
-        topic = topics.zone_measurement(self.round.bess_node)
-        try:
-            m = ZoneMeasurement.from_msg(self.wire.check(topic, msg), topic, self.valid_nodes)
-        except MessageRejected as err:
-            self._rejected(err)
-            return
-        self._run(self.round.on_measurement(m, time.monotonic()))
+        m = self.receive(topics.zone_measurement(self.round.bess_node), msg, ZoneMeasurement, self.valid_nodes)
+        if m is not None:
+            self._run(self.round.on_measurement(m, time.monotonic()))
 
     def _on_multipliers(self, neighbour: int, msg: bytes) -> None:
-        if self.round is None:
-            return
-        topic = topics.multipliers(neighbour)
-        try:
-            mm = Multipliers.from_msg(self.wire.check(topic, msg), topic, self.valid_nodes)
-        except MessageRejected as err:
-            self._rejected(err)
-            return
-        self._run(self.round.on_multipliers(neighbour, mm, time.monotonic()))
+        mm = self.receive(topics.multipliers(neighbour), msg, Multipliers, self.valid_nodes)
+        if mm is not None:
+            self._run(self.round.on_multipliers(neighbour, mm, time.monotonic()))
 
-    def _rejected(self, err: MessageRejected) -> None:
-        self.round.rejected += 1
+    def rejected(self, err: MessageRejected) -> None:
+        """Counted in this period's report too (``rejected_this_period``)."""
+        super().rejected(err)
         self.round.stats["rejected_this_period"] += 1
-        self.rejections(err.topic, err.reason)
 
     # --- actions -> DDS ----------------------------------------------------------------------------
     def _tick(self) -> None:
@@ -234,12 +225,8 @@ class ZoneControllerNode(ManagedNode):
 def default_name(argv: list[str]) -> str:
     """``bess_ctrl_<N>`` from a ``-p bess_node:=N`` among the ROS arguments, so that controllers started by
     hand without a name remap are distinct nodes; ``bess_ctrl`` if no BESS node is given there."""
-    for i, arg in enumerate(argv[:-1]):
-        if arg in ("-p", "--param") and argv[i + 1].startswith("bess_node:="):
-            value = argv[i + 1].split(":=", 1)[1]
-            if value.isdigit():
-                return topics.zone_node(int(value))
-    return "bess_ctrl"
+    value = next((v for v in param_arguments(argv, "bess_node") if v.isdigit()), None)
+    return topics.zone_node(int(value)) if value is not None else "bess_ctrl"
 
 
 def main() -> int:

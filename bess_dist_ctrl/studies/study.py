@@ -154,12 +154,14 @@ def k_sweep_study(cfg: SystemConfig, plant_model: str, weights: list[float], per
                   kernel: str = AGENTS) -> dict[str, Any]:
     """The day for each SoC weight K in ``weights`` (centralised: the optimum the distributed mode reaches),
     beside the day without BESS: loss against the energy the batteries delivered and their end-of-day SoC."""
-    if not weights or any(not (k >= 0.0 and np.isfinite(k)) for k in weights):
-        raise ConfigError("--k-sweep", "cost.soc_weight_k", f"expected finite weights >= 0, got {weights}")
+    if not weights:
+        raise ConfigError("--k-sweep", "cost.soc_weight_k", "expected at least one weight")
+    # every weight checked by the system file's rule (config.LIVE_PARAMETERS) before any day runs
+    weighted = [(k, retuned(cfg, {"soc_weight_k": k})) for k in weights]
     no_bess = run_day(cfg, NONE, plant_model, periods=periods, kernel=kernel)
     rows = []
-    for k in weights:
-        run = run_day(retuned(cfg, {"soc_weight_k": k}), CENTRALIZED, plant_model, periods=periods, kernel=kernel)
+    for k, cfg_k in weighted:
+        run = run_day(cfg_k, CENTRALIZED, plant_model, periods=periods, kernel=kernel)
         entry = _day_entry(cfg, run)
         rows.append({"soc_weight_k": k, **entry, "soc_end_mean": float(np.mean(entry["soc_end"]))})
     return {"case": "day", "plant": plant_model, "periods": len(no_bess.v_max_pu), "mode": CENTRALIZED,

@@ -34,7 +34,7 @@ from rclpy.task import Future
 
 from bess_msgs_py import topics
 from bess_msgs_py.auth import Authenticator
-from bess_msgs_py.errors import ConfigError, ProtocolError
+from bess_msgs_py.errors import ConfigError, MessageRejected, ProtocolError
 from grid_sim_node.config import DEFAULT_SYSTEM_FILE, LIVE_PARAMETERS, SystemConfig, load_system, retuned
 from grid_sim_node.ros import timing
 
@@ -83,6 +83,23 @@ class ManagedNode(LifecycleNode):
     def last_words(self) -> None:
         """What the node reports before it goes (nothing by default)."""
 
+    def receive(self, topic: str, raw: bytes, kind: type, *known: object) -> object | None:
+        """An inbound packet checked on the wire (``self.wire``) and decoded as ``kind`` (its ``from_msg`` with
+        the ``known`` node sets); None if there is no round machine, or if it was rejected: then
+        :meth:`rejected` counts and logs it."""
+        if self.round is None:
+            return None
+        try:
+            return kind.from_msg(self.wire.check(topic, raw), topic, *known)  # type: ignore[attr-defined]
+        except MessageRejected as err:
+            self.rejected(err)
+            return None
+
+    def rejected(self, err: MessageRejected) -> None:
+        """Count a rejected packet in the round machine and log it once per topic (``self.rejections``)."""
+        self.round.rejected += 1  # type: ignore[attr-defined]
+        self.rejections(err.topic, err.reason)  # type: ignore[attr-defined]
+
     def report_authentication(self, wire: Wire, exposure: str) -> None:
         """A WARN, once at configure, when this node runs without message authentication."""
         if not wire.authenticated:
@@ -100,6 +117,13 @@ def declare_number(node: Node, name: str, default: float | int, description: str
     """Declare a numeric parameter that takes an integer or a float on the command line (``:=5`` or
     ``:=5.0``): its type and range are checked at configure with a clear error, never at start-up."""
     node.declare_parameter(name, default, ParameterDescriptor(description=description, dynamic_typing=True))
+
+
+def param_arguments(argv: list[str], name: str) -> list[str]:
+    """The values of every ``-p <name>:=<value>`` (or ``--param``) among a command line's ROS arguments, in order
+    (what a process reads before rclpy has parsed them: its node name, its system file)."""
+    return [argv[i + 1].split(":=", 1)[1] for i, arg in enumerate(argv[:-1])
+            if arg in ("-p", "--param") and argv[i + 1].startswith(f"{name}:=")]
 
 
 def declare_common(node: Node) -> None:

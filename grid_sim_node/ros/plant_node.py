@@ -26,7 +26,7 @@ from sensor_msgs.msg import BatteryState
 from std_msgs.msg import Float64MultiArray
 
 from bess_msgs_py import topics
-from bess_msgs_py.errors import ConfigError, MessageRejected
+from bess_msgs_py.errors import ConfigError
 from bess_msgs_py.messages import BatteryReading, PeriodOptimum, Setpoint
 from bess_msgs_py.protocol import BESS_MODES, OPTIMISED
 from grid_sim_node.choices import (
@@ -271,25 +271,13 @@ class GridSimNode(ManagedNode):
         if self.active and self.round is not None:
             self._run(self.round.on_tick(time.monotonic()))
 
-    def _receive(self, topic: str, msg: bytes, kind: type) -> object | None:
-        """The packet checked on the wire and decoded as ``kind``; None if there is no round machine or it was
-        rejected (then counted and logged)."""
-        if self.round is None:
-            return None
-        try:
-            return kind.from_msg(self.wire.check(topic, msg), topic)
-        except MessageRejected as err:
-            self.round.rejected += 1
-            self.rejections(err.topic, err.reason)
-            return None
-
     def _on_setpoint(self, bess_node: int, msg: bytes) -> None:
-        sp = self._receive(topics.setpoint(bess_node), msg, Setpoint)
+        sp = self.receive(topics.setpoint(bess_node), msg, Setpoint)
         if sp is not None and (self.active or sp.iteration == 0):  # a hold is taken at any time after configure
             self._run(self.round.on_setpoint(bess_node, sp, time.monotonic()))
 
     def _on_optimum(self, msg: bytes) -> None:
-        optimum = self._receive(topics.PERIOD_OPTIMUM, msg, PeriodOptimum)
+        optimum = self.receive(topics.PERIOD_OPTIMUM, msg, PeriodOptimum)
         if optimum is not None:
             self._run(self.round.on_optimum(optimum))
 
