@@ -46,6 +46,11 @@ control:
   stop_primal_residual_pu: 1.0e-3     # and the Lagrangian minimiser meets its equalities and bounds to this
   max_iterations: 300
   step_scale: 0.45                    # accelerated mode: fraction of the Jacobi / zone-block step
+  voltage_step_scale: 0.09            # accelerated mode: the same fraction for the voltage multipliers. Their rows
+                                      # are nearly parallel (every node shares the trunk), so with many of them
+                                      # active at once (a flat profile) Jacobi steps add up: stable with all rows
+                                      # active iff this times lambda_max of the normalised voltage block of the
+                                      # dual Hessian is below 2 (lambda_max 19.7 here: 1.78; docs/derivation.md)
   momentum_across_periods: true       # accelerated mode: keep the Nesterov momentum from one minute to the next
   paper_step_theta: 1.0               # paper_exact mode: constant scalar steps of eqs. (43)-(50), the largest
   paper_step_eta: 1.0e-4              # that keep plain ascent stable on this feeder (1 / max diag R^-1 ~ 4e-4)

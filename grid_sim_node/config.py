@@ -114,6 +114,7 @@ class ControlSettings:
     stop_primal_residual_pu: float
     max_iterations: int
     step_scale: float
+    voltage_step_scale: float
     momentum_across_periods: bool
     paper_step_theta: float
     paper_step_eta: float
@@ -460,6 +461,7 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
         stop_primal_residual_pu=_live(tree, "stop_primal_residual_pu", file),
         max_iterations=int(_live(tree, "max_iterations", file)),
         step_scale=_number(tree, c + "step_scale", file, positive=True),
+        voltage_step_scale=_number(tree, c + "voltage_step_scale", file, positive=True),
         momentum_across_periods=_flag(tree, c + "momentum_across_periods", file),
         paper_step_theta=_number(tree, c + "paper_step_theta", file, positive=True),
         paper_step_eta=_number(tree, c + "paper_step_eta", file, positive=True),

@@ -197,16 +197,16 @@ def test_centralised_optimum_is_a_kkt_point_of_the_nodal_formulation_with_the_ex
     assert report.binding_families == CASES[name][1], (report.tight, report.binding)
 
 
-# The distributed controller does not converge at the two flat band-only points: the voltage profile is flat (small
-# injections, the source moved next to the limit), so many nearly parallel voltage rows are close to active and the
-# per-node dual steps oscillate (measured: setpoint gap 1e-2 p.u. after 300 and still after 3000 iterations, primal
-# residual 1e-2). The neighbouring fractions (v_upper 0.1, v_lower 0.05) converge. A controller defect found by
-# issue 11, reported there; strict, so the day it is fixed this test says so.
+# The two flat band-only points (v_upper_flat, v_lower_flat) did not converge while the voltage multipliers took
+# the same step fraction as the others (0.45): with a flat profile many nearly parallel voltage rows turn active
+# together and the per-node steps add up (setpoint gap 1e-2 p.u. after 3000 iterations). Found by issue 11; fixed by
+# control.voltage_step_scale (docs/derivation.md), and these two points are what shows it.
 # noon_full_batteries (the paper's static case with every battery at its SoC ceiling, found by the property tests at
-# a neighbouring point): the config's 300 iterations end unconverged with a setpoint gap of 0.12 p.u.; 1000 times
-# tighter thresholds converge after 816 iterations to 1.4e-5. From a cold start only: the day's warm start and
-# momentum carried across minutes are not tried here.
-NOT_CONVERGING = {"v_upper_flat", "v_lower_flat", "noon_full_batteries"}
+# a neighbouring point): the config's 300 iterations end unconverged with a setpoint gap of 0.076 p.u.; 1000 times
+# tighter thresholds converge only after 1001 iterations (to 1.9e-5 p.u.). From a cold start only: the day's warm
+# start and momentum carried across minutes are not tried here. A controller defect, strict, so the day it is fixed
+# this test says so.
+NOT_CONVERGING = {"noon_full_batteries"}
 
 
 def _tighter(cfg: SystemConfig) -> SystemConfig:
@@ -218,7 +218,7 @@ def _tighter(cfg: SystemConfig) -> SystemConfig:
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(
-    strict=True, reason="distributed dual ascent oscillates at a flat band-binding point")) if n in NOT_CONVERGING
+    strict=True, reason="distributed dual ascent too slow with every battery full at noon")) if n in NOT_CONVERGING
     else n for n in CASES])
 def test_distributed_controller_reaches_the_centralised_optimum(name, points, feeder):
     point = points[name]

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bess_dist_ctrl.control.inprocess import ModeRunner
-from bess_dist_ctrl.control.rounds import PlantLost
+from bess_dist_ctrl.control.rounds import DualBounds, PlantLost
 from bess_dist_ctrl.studies import faults
 from bess_msgs_py import topics
 from bess_msgs_py.messages import Multipliers, Setpoint
@@ -125,10 +125,12 @@ def test_zone_watchdog_reports_a_silent_plant_once_and_follows_a_restarted_one(c
     assert out and isinstance(out[0], Send) and out[0].message.period == 0 and zone.rejected == 0
 
 
-def test_a_plausible_forged_packet_does_not_knock_the_feeder_out_of_convergence(cfg):
-    """One forged multiplier packet (within the bounds) once drove every later period to the iteration cap."""
+def test_a_plausible_forged_packet_does_not_knock_the_feeder_out_of_convergence(cfg, feeder):
+    """One forged multiplier packet (within the bounds: a twentieth of the dual box) once drove every later
+    period to the iteration cap."""
+    value = 0.05 * DualBounds.from_config(cfg, feeder).nu
     forged = faults.Schedule(inject=lambda t, k: [(topics.multipliers(21), Multipliers(
-        t, k + 40, 0.0, [19], np.full(1, 0.05), np.zeros(1)))] if t == 0 else [])
+        t, k + 40, 0.0, [19], np.full(1, value), np.zeros(1)))] if t == 0 else [])
     sim = faults.SimulatedFeeder(cfg, forged, seed=1)
     its = [sim.run_period(t).iterations for t in range(4)]
     assert its[0] < cfg.control.max_iterations and max(its[1:]) < 60, its

@@ -193,7 +193,7 @@ class BatchedZones:
         for mo, off in zip(models, self._starts, strict=True):
             nz = len(mo.nodes)
             own_r, own_x = mo.lap_r[:, :nz], mo.lap_x[:, :nz]
-            theta.append(s / (mo.path_r / c + mo.path_x))
+            theta.append(r.voltage_scale / (mo.path_r / c + mo.path_x))
             nu.append(s * c / np.diag(own_r))
             rho.append(s / np.diag(own_x))
             kappa.append(s * c / (h**2 * own_r[mo.bess_local, mo.bess_local]))

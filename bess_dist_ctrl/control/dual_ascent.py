@@ -43,6 +43,7 @@ class StepRule:
 
     mode: str = ACCELERATED
     scale: float = 0.45
+    voltage_scale: float = 0.09  # the voltage multipliers' fraction of their Jacobi step (config/system.yaml)
     momentum_across_periods: bool = True
     paper_theta: float = 0.01
     paper_eta: float = 0.01
@@ -247,7 +248,7 @@ class ZoneAgent:
             self._block_nu = self._block_rho = None
             return
         s = self.rule.scale
-        theta = s / (self.model.path_r / c + self.model.path_x)
+        theta = self.rule.voltage_scale / (self.model.path_r / c + self.model.path_x)
         nu = s * c / np.diag(own_r)
         rho = s / np.diag(own_x)
         kappa = s * c / (data.period_h**2 * own_r[self.model.bess_local, self.model.bess_local])

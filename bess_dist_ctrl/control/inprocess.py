@@ -42,6 +42,7 @@ def step_rule(cfg: SystemConfig, mode: str) -> StepRule:
     """The step rule of a zone mode (``distributed`` or ``paper_exact``), from the configuration."""
     c = cfg.control
     return StepRule(mode=PAPER_EXACT if mode == PAPER_EXACT_MODE else ACCELERATED, scale=c.step_scale,
+                    voltage_scale=c.voltage_step_scale,
                     momentum_across_periods=c.momentum_across_periods,
                     paper_theta=c.paper_step_theta, paper_eta=c.paper_step_eta,
                     paper_mu=c.paper_step_mu, paper_kappa=c.paper_step_kappa,
