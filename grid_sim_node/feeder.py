@@ -12,7 +12,10 @@ LinDistFlow relations of the paper, eqs. (8)-(10), read
 so ``V = V0 + R p + X q`` with ``R = A^-1 D_r A^-T``, ``X = A^-1 D_x A^-T``, and the inverses
 ``R^-1 = A^T D_r^-1 A``, ``X^-1 = A^T D_x^-1 A`` are sparse weighted tree Laplacians.
 ``p`` and ``q`` are net injections into the grid (generation minus load).
-No dense n-by-n matrix is ever formed; every solve is a triangular sparse solve, linear in n.
+Every solve is a triangular sparse solve, linear in n. Below ``DENSE_BELOW`` nodes the feeder also
+keeps the path matrix ``A^-1`` (0/1 entries: branch ``j`` lies on the root path of node ``k``) as a
+dense array and applies it and its transpose by matrix products instead: on IEEE 37 a product costs
+1.4 us against 6-7 us for the call of a sparse solve, and the power flows make several per sweep.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from scipy.sparse.linalg import splu
 
 from grid_sim_node.config import BessSpec, BusTable, SystemConfig
 from grid_sim_node.numbering import node_number, node_numbers
+
+DENSE_BELOW = 200  # feeders of fewer nodes than this apply their path matrix dense (see the module docstring)
 
 
 @dataclass
@@ -49,6 +54,17 @@ class Feeder:
         self.x = self.buses.x_pu[1:].copy()
         # parent index in reduced numbering, -1 where the parent is the root
         self.parent_reduced = parent[1:] - 1
+        self._path: np.ndarray | None = None  # dense A^-1 (rows: nodes, columns: branches) on small feeders
+        self._flows: np.ndarray | None = None  # its transpose A^-T, C-contiguous
+        if n < DENSE_BELOW:
+            path = np.zeros((m, m))
+            for k in range(m):  # walk up from every node: exact 0/1 entries, parents before children
+                j = k
+                while j >= 0:
+                    path[k, j] = 1.0
+                    j = self.parent_reduced[j]
+            self._path = path
+            self._flows = np.ascontiguousarray(path.T)
 
     @property
     def n_nodes(self) -> int:
@@ -61,12 +77,17 @@ class Feeder:
 
     # --- flows and voltages -------------------------------------------------------------------
     def branch_flows(self, injection: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
-        """Flow on each branch towards its node: solve ``A^T F = -injection + extra``."""
+        """Flow on each branch towards its node: solve ``A^T F = -injection + extra`` (one column per column
+        of ``injection``, shape (m,) or (m, k))."""
         rhs = -injection if extra is None else extra - injection
+        if self._flows is not None:
+            return self._flows @ rhs
         return self._lu.solve(np.ascontiguousarray(rhs, dtype=float), trans="T")
 
     def path_sum(self, per_branch: np.ndarray) -> np.ndarray:
         """Sum of a per-branch quantity along the path from the root to each node: ``A^-1 v``."""
+        if self._path is not None:
+            return self._path @ per_branch
         return self._lu.solve(np.ascontiguousarray(per_branch, dtype=float))
 
     def apply_r(self, p: np.ndarray) -> np.ndarray:

@@ -42,8 +42,8 @@ def _losses(feeder: Feeder, p_branch: np.ndarray, q_branch: np.ndarray, v_sendin
 
 def lindistflow(feeder: Feeder, p_inj: np.ndarray, q_inj: np.ndarray, v0: float) -> PowerFlowResult:
     """LinDistFlow: lossless flows, ``V_parent - V_node = r P + x Q``."""
-    p_branch = feeder.branch_flows(p_inj)
-    q_branch = feeder.branch_flows(q_inj)
+    flows = feeder.branch_flows(np.column_stack((p_inj, q_inj)))  # P and Q in one solve
+    p_branch, q_branch = flows[:, 0].copy(), flows[:, 1].copy()
     v = v0 - feeder.path_sum(feeder.r * p_branch + feeder.x * q_branch)
     voltage = np.r_[v0, v]
     v_sending = voltage[feeder.parent_reduced + 1]
@@ -58,30 +58,35 @@ def distflow(feeder: Feeder, p_inj: np.ndarray, q_inj: np.ndarray, v0: float,
 
     Backward: ``A^T P = -p + r l`` (eq. 5), ``A^T Q = -q + x l`` (eq. 6) with the squared current
     ``l = (P^2 + Q^2) / V_sending^2`` of the previous sweep. Forward: squared voltages
-    ``V_node^2 = V_sending^2 - 2 (r P + x Q) + (r^2 + x^2) l`` (eq. 7).
+    ``V_node^2 = V_sending^2 - 2 (r P + x Q) + (r^2 + x^2) l`` (eq. 7). P and Q go through each solve
+    as the two columns of one array.
     """
     r, x = feeder.r, feeder.x
+    injection = np.column_stack((p_inj, q_inj))
+    rx = np.column_stack((r, x))
+    z_sq = r**2 + x**2
+    sending = feeder.parent_reduced + 1
     voltage = np.full(feeder.n_nodes, float(v0))
     current_sq = np.zeros(feeder.m)
     for sweep in range(1, max_sweeps + 1):
-        p_branch = feeder.branch_flows(p_inj, r * current_sq)
-        q_branch = feeder.branch_flows(q_inj, x * current_sq)
-        v_sending = voltage[feeder.parent_reduced + 1]
+        flows = feeder.branch_flows(injection, rx * current_sq[:, None])
+        p_branch, q_branch = flows[:, 0], flows[:, 1]
+        v_sending = voltage[sending]
         current_sq = (p_branch**2 + q_branch**2) / v_sending**2
-        drop = 2.0 * (r * p_branch + x * q_branch) - (r**2 + x**2) * current_sq
+        drop = 2.0 * (r * p_branch + x * q_branch) - z_sq * current_sq
         v_sq = v0**2 - feeder.path_sum(drop)
-        if np.any(v_sq <= 0):
+        if v_sq.min() <= 0:
             raise PowerFlowError("DistFlow sweep diverged: a squared voltage became non-positive")
-        new_voltage = np.r_[v0, np.sqrt(v_sq)]
-        change = np.max(np.abs(new_voltage - voltage))
-        voltage = new_voltage
+        v_new = np.sqrt(v_sq)
+        change = np.abs(v_new - voltage[1:]).max()
+        voltage[1:] = v_new
         if change < tol_pu:
-            p_branch = feeder.branch_flows(p_inj, r * current_sq)
-            q_branch = feeder.branch_flows(q_inj, x * current_sq)
-            v_sending = voltage[feeder.parent_reduced + 1]
+            flows = feeder.branch_flows(injection, rx * current_sq[:, None])
+            p_branch, q_branch = flows[:, 0], flows[:, 1]
+            v_sending = voltage[sending]
             eq13, physical = _losses(feeder, p_branch, q_branch, v_sending)
             supply = float(p_branch[feeder.parent_reduced < 0].sum())
-            return PowerFlowResult(voltage, p_branch, q_branch, eq13, physical, sweep, supply)
+            return PowerFlowResult(voltage, p_branch.copy(), q_branch.copy(), eq13, physical, sweep, supply)
     raise PowerFlowError(f"DistFlow sweep did not reach {tol_pu:g} p.u. in {max_sweeps} sweeps")
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from grid_sim_node.battery import advance_energy, limit_setpoints
-from grid_sim_node.feeder import Feeder, synthetic_buses
+from grid_sim_node.feeder import DENSE_BELOW, Feeder, synthetic_buses
 from grid_sim_node.powerflow import distflow, lindistflow
 from grid_sim_node.scenario import static_injections
 
@@ -72,3 +72,21 @@ def test_bess_sign_convention_and_inverter_limits(cfg):
     assert np.all(advance_energy(low, lim.p_pu, 1 / 60) >= spec.soc_min * spec.energy_capacity_puh - 1e-12)
     nan = limit_setpoints(spec, energy, np.full(k, np.nan), np.zeros(k), 1 / 60)
     assert np.all(nan.clipped) and np.all(nan.p_pu == 0.0)
+
+
+def test_dense_path_matrix_of_a_small_feeder_gives_the_sparse_solves(cfg, feeder):
+    """Below DENSE_BELOW nodes the feeder applies its path matrix dense; the power flows then equal those of
+    the sparse triangular solves (the same feeder with the dense operators removed) to rounding, and a large
+    feeder keeps no dense matrix."""
+    assert feeder.m + 1 < DENSE_BELOW and feeder._path is not None
+    np.testing.assert_array_equal(feeder._path, np.linalg.inv(feeder.incidence.toarray()))  # exact 0/1 entries
+    sparse = Feeder(cfg.buses)
+    sparse._path = sparse._flows = None
+    p, q = static_injections(cfg)
+    for solve in (lindistflow, distflow):
+        dense_res, sparse_res = solve(feeder, p, q, 1.025), solve(sparse, p, q, 1.025)
+        np.testing.assert_allclose(dense_res.voltage_pu, sparse_res.voltage_pu, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(dense_res.p_branch_pu, sparse_res.p_branch_pu, rtol=0, atol=1e-13)
+        assert dense_res.sweeps == sparse_res.sweeps
+    big = Feeder(synthetic_buses(DENSE_BELOW))
+    assert big._path is None and big._flows is None
