@@ -60,6 +60,7 @@ class _Plan:
     # authentication tags (``mac:`` dims, :mod:`bess_msgs_py.auth`) differ in their last 64 label bytes
     # from message to message: (dim index, label without them, start, end of those bytes in the prefix)
     tags: tuple[tuple[int, str, int, int], ...] = ()
+    data_dims: Dims = ()  # the dims before trailing tags (one tuple per plan: decoders may test it by identity)
 
 
 # message length -> the plans of the last few layouts of that length, newest first (a topic's layout
@@ -130,8 +131,8 @@ def decode_tags(raw: bytes | bytearray | memoryview) -> tuple[ArrayView, tuple[T
     raw = bytes(raw) if not isinstance(raw, bytes) else raw
     plan = next((p for p in _PLANS.get(len(raw), ()) if _same_prefix(raw, p)), None)
     if plan is not None and plan.tags and plan.tags[0][0] == len(plan.dims) - len(plan.tags):
-        n = plan.tags[0][0]  # the usual case: tags trailing, cut out of the bytes without decoding labels
-        return (ArrayView(plan.dims[:n], plan.data_offset,
+        # the usual case: tags trailing, cut out of the bytes without decoding labels
+        return (ArrayView(plan.data_dims, plan.data_offset,
                           np.frombuffer(raw, dtype="<f8", count=plan.n_data, offset=plan.data_pos)),
                 tuple((head, raw[start:end]) for _, head, start, end in plan.tags))
     view = decode(raw)
@@ -219,6 +220,8 @@ def _parse(raw: bytes) -> ArrayView:
         if len(_PLANS) >= _MAX_PLANS:  # bounded whatever lengths arrive
             _PLANS.clear()
         plans = _PLANS.setdefault(len(raw), [])
-        plans.insert(0, _Plan(raw[:pos], tuple(dims), data_offset, pos, n_data, tuple(tags)))
+        all_dims = tuple(dims)
+        first_tag = tags[0][0] if tags else len(all_dims)
+        plans.insert(0, _Plan(raw[:pos], all_dims, data_offset, pos, n_data, tuple(tags), all_dims[:first_tag]))
         del plans[_PLANS_PER_LENGTH:]
     return ArrayView(tuple(dims), data_offset, data)

@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from math import isfinite
 from typing import ClassVar
 
 import numpy as np
@@ -67,6 +68,12 @@ def _block_plan(layout: str, dims: cdr.Dims, allow_inf: tuple[str, ...]) -> tupl
     return tuple(slices), pos, np.concatenate(must_be_finite)
 
 
+# (layout, allow_inf) -> (the dims object last seen, its data dims, its block plan): the same layout's messages
+# decode to the very same dims tuple (cdr's plan cache), so an identity test skips hashing it for _block_plan
+_LAST_PLAN: dict[tuple[str, tuple[str, ...]], tuple[cdr.Dims, cdr.Dims, tuple | str]] = {}
+_SUM = np.add.reduce
+
+
 def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> LabelledArray:
     """Check a labelled array against ``layout`` and split it into blocks; raise :class:`MessageRejected`.
 
@@ -84,38 +91,60 @@ def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> Label
     else:
         dims = tuple((d.label, int(d.size), int(d.stride)) for d in msg.layout.dim)
         data_offset, data = msg.layout.data_offset, np.asarray(msg.data, dtype=float)
-    data_dims = cdr.without_tags(dims)
-    declared = sum(size for _, size, _ in data_dims)
+    allow = allow_inf if isinstance(allow_inf, tuple) else tuple(allow_inf)
+    last = _LAST_PLAN.get((layout, allow))
+    if last is not None and last[0] is dims:
+        data_dims, plan = last[1], last[2]
+    else:
+        data_dims = cdr.without_tags(dims)
+        plan = None
+    declared = sum(size for _, size, _ in data_dims) if plan is None else plan[1]
     if declared != len(data):  # before any allocation by the declared sizes: a forged size is not a memory bomb
         raise MessageRejected(topic, f"wrong length: {len(data)} values where the layout declares {declared}")
-    plan = _block_plan(layout, data_dims, tuple(allow_inf))
-    if isinstance(plan, str):
-        raise MessageRejected(topic, plan)
+    if plan is None:
+        plan = _block_plan(layout, data_dims, allow)
+        if isinstance(plan, str):
+            raise MessageRejected(topic, plan)
+        _LAST_PLAN[(layout, allow)] = (dims, data_dims, plan)
     slices, _, must_be_finite = plan
     if data_offset != 0:
         raise MessageRejected(topic, f"layout data_offset is {data_offset}, expected 0")
-    finite = np.isfinite(data)
-    if not finite.all():
-        if np.isnan(data).any():
-            raise MessageRejected(topic, "contains NaN")
-        for name, start, stop in slices:
-            if not finite[start:stop][must_be_finite[start:stop]].all():
-                raise MessageRejected(topic, f"block '{name}' is not finite")
-    period, iteration, stamp = data[0], data[1], data[2]
-    if not (finite[:META_SIZE].all() and period >= 0 and iteration >= 0 and period == int(period)
-            and iteration == int(iteration)):
+    if not np.isfinite(_SUM(data)):  # a finite sum: every value finite (the exact test only when it is not)
+        finite = np.isfinite(data)
+        if not finite.all():
+            if np.isnan(data).any():
+                raise MessageRejected(topic, "contains NaN")
+            for name, start, stop in slices:
+                if not finite[start:stop][must_be_finite[start:stop]].all():
+                    raise MessageRejected(topic, f"block '{name}' is not finite")
+    period, iteration, stamp = data[:META_SIZE].tolist()
+    if not (isfinite(period) and isfinite(iteration) and isfinite(stamp) and period >= 0 and iteration >= 0
+            and period == int(period) and iteration == int(iteration)):
         raise MessageRejected(topic, "bad meta (period, iteration, stamp)")
-    return LabelledArray(int(period), int(iteration), float(stamp),
-                         {name: data[start:stop] for name, start, stop in slices})
+    return LabelledArray(int(period), int(iteration), stamp, {name: data[start:stop] for name, start, stop in slices})
+
+
+# (node numbers' bytes, what, id of the valid set) -> (that set, the node list): a topic's packets carry the same
+# node numbers every time, so each distinct block is checked once (the set itself is kept, so a reused id of a
+# freed set cannot match)
+_NODES_SEEN: dict[tuple[bytes, str, int], tuple[set[int] | None, list[int]]] = {}
+_NODES_SEEN_MAX = 4096
 
 
 def _nodes(values: np.ndarray, topic: str, valid: set[int] | None, what: str = "node") -> list[int]:
+    key = (values.tobytes(), what, id(valid))
+    seen = _NODES_SEEN.get(key)
+    if seen is not None and seen[0] is valid:
+        return list(seen[1])
     nodes = [int(v) for v in values]
     if any(n != v for n, v in zip(nodes, values, strict=True)):
         raise MessageRejected(topic, f"{what} numbers must be integers")
     if valid is not None and not set(nodes) <= valid:
         raise MessageRejected(topic, f"unknown {what} {sorted(set(nodes) - valid)}")
-    return nodes
+    if len(_NODES_SEEN) >= _NODES_SEEN_MAX:
+        _NODES_SEEN.clear()
+    _NODES_SEEN[key] = (valid, nodes)
+    return list(nodes)
 
 
 def _same_size(topic: str, n: int, **blocks: np.ndarray) -> None:
@@ -235,7 +264,7 @@ class ZoneMeasurement(_Labelled):
         _same_size(topic, len(nodes), bus_voltage_pu=b["bus_voltage_pu"], p_base_pu=b["p_base_pu"],
                    q_base_pu=b["q_base_pu"])
         _same_size(topic, 1, energy_puh=b["energy_puh"])
-        if (b["bus_voltage_pu"] <= 0).any():
+        if np.minimum.reduce(b["bus_voltage_pu"]) <= 0:  # NaN is rejected above
             raise MessageRejected(topic, "non-positive voltage")
         return cls(d.period, d.iteration, d.stamp_s, nodes, b["bus_voltage_pu"].copy(), b["p_base_pu"].copy(),
                    b["q_base_pu"].copy(), float(b["energy_puh"][0]))
