@@ -1,0 +1,127 @@
+"""Where the CPU of the running ROS system goes: every callback, round event and wire call timed in the processes.
+
+Runs ``bringup`` (distributed, the day case, a stretch of periods) with a ``sitecustomize`` on the
+processes' path that wraps, in every node, the zone callbacks, the round-machine events, the wire layer
+(``Wire.encode``, ``ManagedNode.receive``: tag and decode) and ``Publisher.publish`` with a timer of the
+CPU time of the calling thread. Nothing of the package is changed; the wrappers cost about a microsecond a
+call. Prints one JSON object: per role (``plant``, ``controllers``) and call, the count, the CPU seconds
+and the microseconds per call, beside each process's CPU seconds and the run's wall time.
+
+    PYTHONPATH=. .venv/bin/python bench/profile_ros.py [--first-period 600] [--periods 240] [--no-authentication]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from collections import defaultdict
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+from ros_helpers import ros_env, run_bringup
+
+# wrapped in every process that imports the module: module -> (class, methods, label prefix)
+WRAPPED = {
+    "grid_sim_node.ros.common": [("Wire", ("encode",), ""), ("ManagedNode", ("receive",), "")],
+    "bess_dist_ctrl.control.rounds": [("ZoneRound", ("on_measurement", "on_multipliers", "on_tick"), "round.")],
+    "bess_dist_ctrl.ros.zone_node": [("ZoneControllerNode", ("_on_measurement", "_on_multipliers", "_tick"),
+                                      "callback.")],
+    "rclpy.publisher": [("Publisher", ("publish",), "")],
+}
+
+SITECUSTOMIZE = '''
+import atexit, importlib.machinery, os, sys, time
+WRAPPED = {wrapped!r}
+OUT = {out!r}
+_acc = {{}}
+
+def _wrap(owner, name, label):
+    inner = getattr(owner, name)
+    def timed(*args, **kwargs):
+        start = time.thread_time_ns()
+        try:
+            return inner(*args, **kwargs)
+        finally:
+            entry = _acc.setdefault(label, [0, 0])
+            entry[0] += time.thread_time_ns() - start
+            entry[1] += 1
+    setattr(owner, name, timed)
+
+class _Finder:
+    def find_spec(self, name, path=None, target=None):
+        if name not in WRAPPED:
+            return None
+        spec = importlib.machinery.PathFinder.find_spec(name, path)
+        run = spec.loader.exec_module
+        def exec_module(module):
+            run(module)
+            for cls, methods, prefix in WRAPPED[name]:
+                for method in methods:
+                    _wrap(getattr(module, cls), method, prefix + method)
+        spec.loader.exec_module = exec_module
+        return spec
+
+sys.meta_path.insert(0, _Finder())
+
+def _dump():
+    if _acc:
+        with open(os.path.join(OUT, str(os.getpid()) + ".json"), "w") as fh:
+            fh.write(__import__("json").dumps({{"argv": sys.argv, "calls": _acc}}))
+
+atexit.register(_dump)
+'''
+
+
+def role(argv: list[str]) -> str | None:
+    """The role of a process from its command line (the plant, a controller, or None for the others)."""
+    line = " ".join(argv)
+    if "grid_sim_node" in line:
+        return "plant"
+    if "bess_dist_ctrl/__main__.py" in line or "bess_dist_ctrl.ros.zone_node" in line:
+        return "controllers"
+    return None
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--first-period", type=int, default=600, help="first period of the day case (600 = 10:00)")
+    ap.add_argument("--periods", type=int, default=240, help="periods to run")
+    ap.add_argument("--no-authentication", action="store_true", help="run without message authentication")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="profile_ros_") as tmp:
+        site, out = Path(tmp) / "site", Path(tmp) / "calls"
+        site.mkdir()
+        out.mkdir()
+        (site / "sitecustomize.py").write_text(SITECUSTOMIZE.format(wrapped=WRAPPED, out=str(out)))
+        env = ros_env()
+        env["PYTHONPATH"] = f"{site}:{env['PYTHONPATH']}"
+        extra = ["--first-period", str(args.first_period), "--periods", str(args.periods)]
+        if args.no_authentication:
+            extra.append("--no-authentication")
+        run = run_bringup(Path(tmp) / "bag", "distributed", case="day", env=env, extra=extra, timeout_s=3600)
+        totals: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(lambda: [0, 0.0]))
+        for file in out.glob("*.json"):
+            record = json.loads(file.read_text())
+            who = role(record["argv"])
+            if who is None:
+                continue
+            for label, (ns, count) in record["calls"].items():
+                totals[who][label][0] += count
+                totals[who][label][1] += ns / 1e9
+    cpu = run["cpu_s"]
+    result = {
+        "authentication": not args.no_authentication, "periods": run["periods"],
+        "iterations": run["iterations_total"], "run_s": run["run_s"],
+        "cpu_s": {"plant": cpu["grid_sim"], "recorder": cpu["recorder"],
+                  "controllers": round(sum(c for n, c in cpu.items() if n.startswith("bess_ctrl_")), 2)},
+        "calls": {who: {label: {"count": int(n), "cpu_s": round(s, 3), "us_per_call": round(1e6 * s / n, 1)}
+                        for label, (n, s) in sorted(calls.items())} for who, calls in sorted(totals.items())},
+    }
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
