@@ -42,6 +42,7 @@ class Plant:
         self.cfg = cfg
         self.feeder = feeder
         self.model = model
+        self.soc_weight_k = cfg.soc_weight_k  # K of eq. (23); the plant round changes it when an operator does
         self._solve = SOLVERS[model]
         self.bess_index = reduced_index(cfg.bess.nodes)
         self.r_bb = feeder.r_block(self.bess_index)
@@ -86,7 +87,7 @@ class Plant:
         """Eq. (23) for the current period (BESS energies at its start) and the applied active power."""
         spec = self.cfg.bess
         gap = spec.soc_reference * spec.energy_capacity_puh - self.energy_puh
-        return regulation_cost_pu(self.cfg.soc_weight_k, gap, self.cfg.control.period_h, self.r_bb, p_applied_pu)
+        return regulation_cost_pu(self.soc_weight_k, gap, self.cfg.control.period_h, self.r_bb, p_applied_pu)
 
     def objective_pu(self, measurement: PlantMeasurement) -> float:
         """What the controllers minimise, for ``measurement`` of the current period: the eq. (13) loss plus

@@ -150,6 +150,9 @@ class PlantRoundSettings:
     # send grid/state at every period's start in every mode (a centralised controller in its reference role
     # answers with the period's optimum, central/period_optimum, for the summary's gap)
     publish_state: bool = False
+    # K of eq. (23) the summary's regulation cost uses (an operator may change it live, as the controllers'); None:
+    # the plant's own configuration
+    soc_weight_k: float | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in PLANT_MODES:
@@ -167,7 +170,7 @@ class PlantRoundSettings:
         budget = cfg.control.period_s / real_time_factor if real_time_factor > 0 else math.inf
         return cls(mode, tuple(cfg.bess.nodes), zone_node_numbers(cfg), cfg.buses.n_nodes, cfg.control.stop_rule,
                    cfg.control.period_s, n_periods, cfg.v_lower_pu, cfg.v_upper_pu, round_deadline_s, resend_after_s,
-                   budget, publish_state)
+                   budget, publish_state, cfg.soc_weight_k)
 
 
 class PlantRound:
@@ -218,6 +221,8 @@ class PlantRound:
         t = self.period + 1
         if self._retuned is not None:  # an operator's change takes effect at a period boundary
             self.settings, self._retuned, self.retuned_at = self._retuned, None, t
+            if self.settings.soc_weight_k is not None:
+                self.plant.soc_weight_k = self.settings.soc_weight_k
         self.period, self.open, self._last, self._optimum = t, True, None, None
         self.period_opened_s = now_s
         self.fallback -= self._rejoining  # controllers that spoke since the last round: awaited from the start
@@ -250,7 +255,7 @@ class PlantRound:
         return actions
 
     def retune(self, settings: PlantRoundSettings) -> None:
-        """Use ``settings`` (voltage band, stop rule, deadlines changed live) from the next period on."""
+        """Use ``settings`` (voltage band, SoC weight, stop rule, deadlines changed live) from the next period on."""
         if settings.mode != self.settings.mode or settings.bess_nodes != self.settings.bess_nodes:
             raise ProtocolError("retune: the mode and the BESS of a running feeder cannot change")
         self._retuned = settings

@@ -354,3 +354,27 @@ def test_a_live_change_takes_effect_at_the_next_period_in_every_machine(cfg):
     assert zone.limits.v_upper == 1.04 and zone.data.v_upper == 1.04 and zone.retuned_at == 1
     with pytest.raises(ProtocolError):
         plant.retune(dataclasses.replace(plant.settings, mode="centralized"))
+
+
+def test_a_soc_weight_changed_live_reaches_the_plants_regulation_cost(cfg, feeder):
+    """An operator's K (soc_weight_k, a live parameter of every node) is what the plant's summary prices from
+    the next period on, as the controllers optimise with it; it used to keep the system file's K."""
+    from grid_sim_node.battery import regulation_cost_pu
+    from grid_sim_node.config import retuned
+    from grid_sim_node.scenario import period_injections
+
+    noon = round(cfg.static.minute * 60.0 / cfg.control.period_s)
+    runner = ModeRunner(cfg, feeder, "centralized", "lindistflow", cfg.day_soc_initial,
+                        lambda t: period_injections(cfg, noon + t), n_periods=2)
+    runner.run_period()
+    live = retuned(cfg, {"soc_weight_k": 20 * cfg.soc_weight_k})
+    runner.round.retune(dataclasses.replace(runner.round.settings, soc_weight_k=live.soc_weight_k))
+    runner.central.retune(live)
+    spec, plant = cfg.bess, runner.plant
+    gap = spec.soc_reference * spec.energy_capacity_puh - plant.energy_puh
+    second = runner.run_period()
+    assert runner.round.retuned_at == 1
+    priced = [regulation_cost_pu(k, gap, cfg.control.period_h, plant.r_bb, second.p_pu)
+              for k in (live.soc_weight_k, cfg.soc_weight_k)]
+    assert abs(priced[0] - priced[1]) > 1e-6 * abs(priced[0])
+    assert second.regulation_cost_pu == pytest.approx(priced[0], rel=1e-12)

@@ -179,7 +179,8 @@ class GridSimNode(ManagedNode):
         _check_resend(seconds["resend_after_s"], seconds["round_deadline_s"])
         if self.round is not None:
             self.round.retune(replace(self.round.settings, v_lower_pu=cfg.v_lower_pu, v_upper_pu=cfg.v_upper_pu,
-                                      stop=cfg.control.stop_rule, round_deadline_s=seconds["round_deadline_s"],
+                                      soc_weight_k=cfg.soc_weight_k, stop=cfg.control.stop_rule,
+                                      round_deadline_s=seconds["round_deadline_s"],
                                       resend_after_s=seconds["resend_after_s"]))
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
