@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -160,6 +160,13 @@ class PlantRoundSettings:
         if not (self.resend_after_s > 0.0 and self.round_deadline_s > 0.0 and self.period_budget_s > 0.0):
             raise ProtocolError(f"resend_after_s {self.resend_after_s} and round_deadline_s {self.round_deadline_s} "
                                 "must be positive")
+
+    def with_live(self, cfg: SystemConfig, **seconds: float) -> PlantRoundSettings:
+        """These settings with the live parameters of ``cfg`` (voltage band, SoC weight, stop rule; see
+        ``config.LIVE_PARAMETERS``) and any deadline given in ``seconds`` (``round_deadline_s``,
+        ``resend_after_s``): what :meth:`PlantRound.retune` takes after an operator's change."""
+        return replace(self, v_lower_pu=cfg.v_lower_pu, v_upper_pu=cfg.v_upper_pu, soc_weight_k=cfg.soc_weight_k,
+                       stop=cfg.control.stop_rule, **seconds)
 
     @classmethod
     def from_config(cls, cfg: SystemConfig, mode: str, n_periods: int | None,

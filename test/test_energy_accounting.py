@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from bess_dist_ctrl.studies.study import DAY_MODES, day_study
+from grid_sim_node.config import retuned
 from grid_sim_node.scenario import period_injections
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -94,3 +95,55 @@ def test_k_sweep_refuses_a_negative_weight():
     done = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.study", "day", "--k-sweep", "0.6", "-1", "--json"],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "cost.soc_weight_k" in done.stderr, done.stderr
+
+
+def test_an_end_of_day_target_returns_the_batteries_and_keeps_most_of_the_saving(cfg):
+    """The K schedule (--soc-target): the system file's K until the hour, then rising to the final K at midnight.
+    Centralised day: the batteries end near their reference SoC (about equal terminal energy, as the constant
+    K = 3000 of the sweep), yet the loss falls well below what that constant K leaves, because they may still
+    cycle during the day; the band holds."""
+    from bess_dist_ctrl.control.inprocess import run_day
+    from bess_dist_ctrl.studies.study import _day_entry, end_of_day_weights
+    from grid_sim_node.choices import CENTRALIZED, NONE
+
+    weights = end_of_day_weights(cfg, 18.0, 3000.0)
+    first = round(18 * 3600 / cfg.control.period_s)
+    assert weights(first - 1) == cfg.soc_weight_k and weights(cfg.periods_per_day - 1) == 3000.0
+    assert weights(first) < weights(first + 60) < 3000.0
+    target = _day_entry(cfg, run_day(cfg, CENTRALIZED, soc_weight_k=weights))
+    constant = _day_entry(cfg, run_day(retuned(cfg, {"soc_weight_k": 3000.0}), CENTRALIZED))
+    no_bess = _day_entry(cfg, run_day(cfg, NONE))
+    reference = cfg.bess.soc_reference
+    assert np.abs(np.array(target["soc_end"]) - reference).max() < 0.01
+    assert abs(target["bess_net_energy_mwh"]) < 0.05
+    assert target["energy_loss_eq13_mwh"] < 0.6 * constant["energy_loss_eq13_mwh"]
+    assert constant["energy_loss_eq13_mwh"] < no_bess["energy_loss_eq13_mwh"]
+    assert target["overvoltage_minutes"] == 0.0 and target["undervoltage_minutes"] == 0.0
+
+
+def test_the_distributed_controller_follows_a_live_k_schedule(cfg):
+    """K changed on every node between periods: the distributed day equals the centralised one to the stop rule."""
+    from bess_dist_ctrl.control.inprocess import run_day
+    from grid_sim_node.choices import CENTRALIZED, DISTRIBUTED
+
+    periods = 30
+
+    def weights(t: int) -> float:
+        return cfg.soc_weight_k if t < 10 else 1000.0
+
+    central = run_day(cfg, CENTRALIZED, periods=periods, soc_weight_k=weights)
+    dist = run_day(cfg, DISTRIBUTED, periods=periods, soc_weight_k=weights)
+    unscheduled = run_day(cfg, CENTRALIZED, periods=periods)
+    assert np.abs(central.soc[-1] - unscheduled.soc[-1]).max() > 1e-4  # the schedule changes the day
+    assert np.abs(dist.soc - central.soc).max() < 1e-4
+    assert np.abs(dist.p_pu - central.p_pu).max() < 10 * cfg.control.stop_primal_residual_pu
+
+
+def test_the_end_of_day_target_refuses_bad_input():
+    for args, named in ((["day", "--soc-target", "25", "3000"], "--soc-target"),
+                        (["day", "--soc-target", "18", "-1"], "cost.soc_weight_k"),
+                        (["static", "--soc-target", "18", "3000"], "--soc-target"),
+                        (["day", "--soc-target", "18", "3000", "--kernel", "batched"], "kernel")):
+        done = subprocess.run([sys.executable, "-m", "bess_dist_ctrl.study", *args, "--json", "--quiet"],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2 and named in done.stderr, (args, done.stderr)

@@ -336,15 +336,14 @@ def test_real_time_a_period_closes_when_its_time_is_up_with_the_last_round_appli
 
 
 def test_a_live_change_takes_effect_at_the_next_period_in_every_machine(cfg):
-    from bess_dist_ctrl.control.dual_ascent import ZoneLimits
     from grid_sim_node.config import retuned
 
     runner = _runner(cfg, n_periods=None)
     plant, zone = runner.round, _zone(runner, 9)
     new = retuned(cfg, {"v_upper_pu": 1.04, "max_iterations": 50})
     plant.begin_period(0.0)
-    plant.retune(dataclasses.replace(plant.settings, v_upper_pu=new.v_upper_pu, stop=new.control.stop_rule))
-    zone.retune(ZoneLimits.from_config(zone.model, new), new.control.stop_rule, 1.0, 10.0)
+    plant.retune(plant.settings.with_live(new))
+    zone.retune(new, 1.0, 10.0)
     assert plant.settings.v_upper_pu == cfg.v_upper_pu and zone.limits.v_upper == cfg.v_upper_pu  # not mid-period
     plant.open = False  # the period ends
     m = next(a.message for a in plant.begin_period(1.0)
@@ -352,6 +351,7 @@ def test_a_live_change_takes_effect_at_the_next_period_in_every_machine(cfg):
     assert plant.settings.v_upper_pu == 1.04 and plant.settings.stop.max_iterations == 50 and plant.retuned_at == 1
     zone.on_measurement(m, 1.0)
     assert zone.limits.v_upper == 1.04 and zone.data.v_upper == 1.04 and zone.retuned_at == 1
+    assert (zone.neighbour_timeout_s, zone.plant_timeout_s) == (1.0, 10.0)
     with pytest.raises(ProtocolError):
         plant.retune(dataclasses.replace(plant.settings, mode="centralized"))
 
@@ -368,8 +368,7 @@ def test_a_soc_weight_changed_live_reaches_the_plants_regulation_cost(cfg, feede
                         lambda t: period_injections(cfg, noon + t), n_periods=2)
     runner.run_period()
     live = retuned(cfg, {"soc_weight_k": 20 * cfg.soc_weight_k})
-    runner.round.retune(dataclasses.replace(runner.round.settings, soc_weight_k=live.soc_weight_k))
-    runner.central.retune(live)
+    runner.retune(live)
     spec, plant = cfg.bess, runner.plant
     gap = spec.soc_reference * spec.energy_capacity_puh - plant.energy_puh
     second = runner.run_period()

@@ -27,7 +27,7 @@ from bess_msgs_py.errors import ConfigError, ProtocolError
 from bess_msgs_py.messages import BusVoltage, Setpoint
 from grid_sim_node.choices import CENTRALIZED, DAY, STATIC, STUDY_MODES, ZONE_MODES, plant_mode
 from grid_sim_node.choices import PAPER_EXACT as PAPER_EXACT_MODE
-from grid_sim_node.config import SystemConfig
+from grid_sim_node.config import SystemConfig, retuned
 from grid_sim_node.feeder import Feeder
 from grid_sim_node.plant import Plant, PlantMeasurement
 from grid_sim_node.rounds import PeriodClosed, PlantRound, PlantRoundSettings, Rejected, Send
@@ -133,6 +133,15 @@ class ModeRunner:
             self._routes[topics.GRID_STATE] = [lambda st, now: self.central.on_state(st, now)]
             self._routes[topics.PERIOD_OPTIMUM] = [lambda opt, now: self.round.on_optimum(opt)]
 
+    def retune(self, live: SystemConfig) -> None:
+        """An operator's live change (``live``: the config with new live parameters, ``config.retuned``) on every
+        node of the feeder at once; each machine takes it at its next period boundary, as the ROS nodes do."""
+        self.round.retune(self.round.settings.with_live(live))
+        for zone in self.zones:
+            zone.retune(live)
+        if self.central is not None:
+            self.central.retune(live)
+
     def _given_injections(self, period: int) -> tuple[np.ndarray, np.ndarray]:
         if self._next is None:
             raise ProtocolError("ModeRunner: run_period() needs the period's injections")
@@ -228,15 +237,22 @@ class DayRun:
 
 
 def run_day(cfg: SystemConfig, mode: str, plant_model: str = "lindistflow", progress: bool = False,
-            periods: int | None = None, kernel: str = AGENTS) -> DayRun:
+            periods: int | None = None, kernel: str = AGENTS,
+            soc_weight_k: Callable[[int], float] | None = None) -> DayRun:
     """The 24-hour case (paper sec. 5.2), ``control.period_s`` per period, warm-started from period to period.
 
-    ``periods``: only the first ones (default: the whole day); ``kernel``: see :func:`mode_runner`.
+    ``periods``: only the first ones (default: the whole day); ``kernel``: see :func:`mode_runner`;
+    ``soc_weight_k``: K of eq. (23) per period (a schedule), set on every node as an operator's live change
+    (:meth:`ModeRunner.retune`) before each period whose K differs from the last; the per-agent kernel only.
     """
     feeder = Feeder(cfg.buses)
     periods = cfg.periods_per_day if periods is None else periods
+    if soc_weight_k is not None and kernel != AGENTS:
+        raise ConfigError("study", "kernel", f"a SoC weight schedule is set through the round machines' live "
+                          f"retune, which only the {AGENTS!r} kernel has")
     runner = mode_runner(cfg, feeder, mode, plant_model, cfg.day_soc_initial, lambda t: case_injections(cfg, DAY, t),
                          n_periods=periods, kernel=kernel)
+    k_in_force = cfg.soc_weight_k
     k = len(cfg.bess.nodes)
     out = {name: np.zeros((periods, k)) for name in ("p", "q")}
     soc = np.zeros((periods + 1, k))
@@ -245,6 +261,9 @@ def run_day(cfg: SystemConfig, mode: str, plant_model: str = "lindistflow", prog
     start = time.perf_counter()
     for t in range(periods):
         soc[t] = runner.plant.soc
+        if soc_weight_k is not None and soc_weight_k(t) != k_in_force:
+            k_in_force = soc_weight_k(t)
+            runner.retune(retuned(cfg, {"soc_weight_k": k_in_force}))  # type: ignore[union-attr]
         outcome = runner.run_period()
         v = outcome.measurement.voltage_pu
         out["p"][t], out["q"][t], voltage[t] = outcome.p_pu, outcome.q_pu, v

@@ -342,10 +342,14 @@ class ZoneRound:
             self._catch_up = (self._catch_up[0], m)
         return []
 
-    def retune(self, limits: ZoneLimits, stop: StopRule, neighbour_timeout_s: float, plant_timeout_s: float) -> None:
-        """Use these (voltage band, SoC weight, stop rule, timeouts changed live) from the next period on."""
-        self._retuned = {"limits": limits, "stop": stop, "neighbour_timeout_s": neighbour_timeout_s,
-                         "plant_timeout_s": plant_timeout_s}
+    def retune(self, cfg: SystemConfig, neighbour_timeout_s: float | None = None,
+               plant_timeout_s: float | None = None) -> None:
+        """Use the live parameters of ``cfg`` (voltage band, SoC weight, stop rule; ``config.LIVE_PARAMETERS``)
+        and any timeout given from the next period on (an operator's change)."""
+        self._retuned = {"limits": ZoneLimits.from_config(self.model, cfg), "stop": cfg.control.stop_rule,
+                         "neighbour_timeout_s": self.neighbour_timeout_s if neighbour_timeout_s is None
+                         else neighbour_timeout_s,
+                         "plant_timeout_s": self.plant_timeout_s if plant_timeout_s is None else plant_timeout_s}
 
     def _begin_period(self, m: ZoneMeasurement) -> None:
         if self._retuned:  # an operator's change takes effect at a period boundary

@@ -131,8 +131,7 @@ class ZoneControllerNode(ManagedNode):
     def _retune(self, cfg: SystemConfig, seconds: dict[str, float]) -> None:
         """A live change (LiveParameters): the round machine uses it from the next period on."""
         if self.round is not None:
-            self.round.retune(ZoneLimits.from_config(self.round.model, cfg), cfg.control.stop_rule,
-                              seconds["neighbour_timeout_s"], seconds["plant_timeout_s"])
+            self.round.retune(cfg, seconds["neighbour_timeout_s"], seconds["plant_timeout_s"])
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Answer rounds once the plant, the neighbours and the recorder are matched on both topics."""

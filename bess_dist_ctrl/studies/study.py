@@ -3,7 +3,9 @@
 Prints one JSON object on stdout (progress goes to stderr). ``--plant distflow`` runs the studies
 on the nonlinear DistFlow plant; voltages and violations are then those of that plant.
 ``--variant stressed`` runs them with every PV at ``cases.stressed.pv_scale`` times its rating, where
-the upper voltage limit binds around noon. ``--out DIR`` writes the per-period (day) or
+the upper voltage limit binds around noon. ``day --k-sweep K ...`` runs the centralised day per SoC
+weight; ``day --soc-target HOUR K`` the three modes with an end-of-day SoC target (K rising from HOUR to
+K at midnight, set on every node as a live change). ``--out DIR`` writes the per-period (day) or
 per-iteration (static) time series as CSV.
 
 One name per quantity (the same as the bags' fields): ``loss_eq13`` is the paper's eq. (13),
@@ -20,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -127,13 +130,36 @@ def _day_entry(cfg: SystemConfig, run: DayRun) -> dict[str, Any]:
     }
 
 
+def end_of_day_weights(cfg: SystemConfig, from_hour: float, k_end: float) -> Callable[[int], float]:
+    """An end-of-day SoC target as a schedule of K (eq. 23): the system file's K until ``from_hour``, then rising
+    linearly to ``k_end`` at the day's last period, so that the batteries may cycle during the day and are
+    pulled back to their reference SoC by midnight. ConfigError naming the option if out of range."""
+    if not 0.0 <= from_hour < 24.0:
+        raise ConfigError("--soc-target", "from_hour", f"expected an hour in [0, 24), got {from_hour}")
+    retuned(cfg, {"soc_weight_k": k_end})  # the system file's rule for K
+    k0, periods = cfg.soc_weight_k, cfg.periods_per_day
+    first = min(round(from_hour * 3600.0 / cfg.control.period_s), periods - 1)
+
+    def weight(t: int) -> float:
+        return k0 if t < first else k0 + (k_end - k0) * (t - first + 1) / (periods - first)
+
+    return weight
+
+
 def day_study(cfg: SystemConfig, plant_model: str, out: Path | None = None, progress: bool = True,
-              periods: int | None = None, kernel: str = AGENTS) -> dict[str, Any]:
+              periods: int | None = None, kernel: str = AGENTS,
+              soc_target: tuple[float, float] | None = None) -> dict[str, Any]:
     """Run the 24-hour case (or its first ``periods``) for the three modes and return the JSON-ready summary
-    (``kernel``: inprocess.mode_runner)."""
-    runs = {name: run_day(cfg, mode, plant_model, progress=progress, periods=periods, kernel=kernel)
+    (``kernel``: inprocess.mode_runner; ``soc_target``: (from hour, final K) of :func:`end_of_day_weights`,
+    set on every node as live changes of K)."""
+    weights = None if soc_target is None else end_of_day_weights(cfg, *soc_target)
+    runs = {name: run_day(cfg, mode, plant_model, progress=progress, periods=periods, kernel=kernel,
+                          soc_weight_k=weights)
             for name, mode in DAY_MODES.items()}
     summary: dict[str, Any] = {"case": "day", "plant": plant_model, "periods": len(runs["no_bess"].v_max_pu)}
+    if soc_target is not None:
+        summary["soc_target"] = {"from_hour": soc_target[0], "soc_weight_k_from": cfg.soc_weight_k,
+                                 "soc_weight_k_end": soc_target[1], "soc_reference": cfg.bess.soc_reference.tolist()}
     for name, run in runs.items():
         summary[name] = _day_entry(cfg, run)
     dist = runs["distributed"]
@@ -200,6 +226,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--k-sweep", type=float, nargs="+", default=None, metavar="K",
                         help="day: instead of the three modes, the centralised day for each SoC weight K (loss "
                              "against the batteries' net energy and end-of-day SoC), beside the day without BESS")
+    parser.add_argument("--soc-target", type=float, nargs=2, default=None, metavar=("HOUR", "K"),
+                        help="day: an end-of-day SoC target, K rising linearly from the system file's value at HOUR "
+                             "to K at midnight (set on every node as a live change), so the batteries end the day "
+                             "near their reference SoC")
     parser.add_argument("--kernel", choices=KERNELS, default=AGENTS,
                         help="batched: the zone agents stepped together over flat arrays (same results to rounding)")
     args = parser.parse_args(argv)
@@ -209,8 +239,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     cfg = with_variant(cfg, args.variant)
-    if args.k_sweep is not None and args.case != "day":
-        print("error: --k-sweep is a day study", file=sys.stderr)
+    for option, value in (("--k-sweep", args.k_sweep), ("--soc-target", args.soc_target)):
+        if value is not None and args.case != "day":
+            print(f"error: {option} is a day study", file=sys.stderr)
+            return 2
+    if args.k_sweep is not None and args.soc_target is not None:
+        print("error: --k-sweep and --soc-target are two different studies; give one", file=sys.stderr)
         return 2
     if args.case == "static":
         summary = static_study(cfg, args.plant, args.out, kernel=args.kernel)
@@ -221,8 +255,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {err}", file=sys.stderr)
             return 2
     else:
-        summary = day_study(cfg, args.plant, args.out, progress=not args.quiet, periods=args.periods,
-                            kernel=args.kernel)
+        try:
+            summary = day_study(cfg, args.plant, args.out, progress=not args.quiet, periods=args.periods,
+                                kernel=args.kernel, soc_target=None if args.soc_target is None
+                                else (args.soc_target[0], args.soc_target[1]))
+        except ConfigError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
     summary["variant"] = args.variant
     print(json.dumps(summary) if args.json else _readable(summary))
     return 0

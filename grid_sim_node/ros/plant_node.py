@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
 
 from builtin_interfaces.msg import Time as TimeMsg
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
@@ -178,10 +177,8 @@ class GridSimNode(ManagedNode):
         """A live change (LiveParameters): the round machine uses it from the next period on."""
         _check_resend(seconds["resend_after_s"], seconds["round_deadline_s"])
         if self.round is not None:
-            self.round.retune(replace(self.round.settings, v_lower_pu=cfg.v_lower_pu, v_upper_pu=cfg.v_upper_pu,
-                                      soc_weight_k=cfg.soc_weight_k, stop=cfg.control.stop_rule,
-                                      round_deadline_s=seconds["round_deadline_s"],
-                                      resend_after_s=seconds["resend_after_s"]))
+            self.round.retune(self.round.settings.with_live(cfg, round_deadline_s=seconds["round_deadline_s"],
+                                                            resend_after_s=seconds["resend_after_s"]))
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.active = True
