@@ -25,6 +25,7 @@ import osqp
 import scipy.sparse as sp
 
 from bess_dist_ctrl.control.problem import PeriodProblem
+from grid_sim_node.battery import power_bounds
 from grid_sim_node.feeder import Feeder
 
 ELASTIC_PENALTY = 1.0e3  # cost per p.u. of voltage-limit violation when the hard problem is infeasible
@@ -99,10 +100,15 @@ class CentralizedSolver:
         f = np.r_[self.r_b.T @ problem.p_base + self.k_weight * self.period_h * (self.r_bb @ problem.energy_gap),
                   self.x_b.T @ problem.q_base]
         m = self.feeder.m
+        # the energy rows (-dT P, the change of E) widened to what the inverter limits allow: a battery that starts
+        # outside its range by more than one period at full rating is sent back at full rating (battery.power_bounds,
+        # as the plant and the agents clip it) instead of making the problem infeasible; no change for any other
+        p_low, p_high = power_bounds(problem.p_max, problem.energy_puh, problem.energy_min, problem.energy_max,
+                                     self.period_h)
         lower = np.r_[np.full(m, problem.v_lower) - v_base, -problem.p_max, -problem.q_max,
-                      problem.energy_min - problem.energy_puh]
+                      np.minimum(problem.energy_min - problem.energy_puh, -self.period_h * p_high)]
         upper = np.r_[np.full(m, problem.v_upper) - v_base, problem.p_max, problem.q_max,
-                      problem.energy_max - problem.energy_puh]
+                      np.maximum(problem.energy_max - problem.energy_puh, -self.period_h * p_low)]
         return QpData(self._hessian_full, f, self.constraints, lower, upper)
 
     def solve(self, problem: PeriodProblem) -> CentralSolution:
@@ -126,6 +132,12 @@ class CentralizedSolver:
                                    int(result.info.iter))
         sol = self._solve_elastic(data)
         ms = (time.perf_counter() - start) * 1e3
+        if sol.info.status not in ("solved", "solved inaccurate"):
+            # no answer: OSQP's x then holds placeholders (2**31), which the limits would turn into every converter's
+            # full injection; NaN is what limit_setpoints makes a safe setpoint of (P = Q = 0 within the SoC limits)
+            nan = np.full(k, np.nan)
+            return CentralSolution(nan, nan.copy(), np.full(len(data.lower), np.nan), sol.info.status, ms, True,
+                                   int(sol.info.iter))
         return CentralSolution(sol.x[:k].copy(), sol.x[k:2 * k].copy(), sol.y.copy(), sol.info.status, ms, True,
                                int(sol.info.iter))
 
