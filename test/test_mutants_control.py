@@ -263,6 +263,9 @@ def test_a_solve_without_an_answer_gives_safe_setpoints(cfg: SystemConfig, feede
     sol = solver.solve(problem)
     assert sol.elastic and sol.status == "primal infeasible"
     assert np.isnan(sol.p_pu).all() and np.isnan(sol.q_pu).all()
+    rows = solver.constraints.shape[0]
+    assert sol.dual.dtype == np.float64 and sol.dual.shape == (rows,) and np.isnan(sol.dual).all()
+    assert isinstance(sol.solve_ms, float) and sol.solve_ms >= 0.0 and sol.iterations == 25
     limited = limit_setpoints(cfg.bess, problem.energy_puh, sol.p_pu, sol.q_pu, cfg.control.period_h)
     np.testing.assert_array_equal(limited.p_pu, 0.0)
     np.testing.assert_array_equal(limited.q_pu, 0.0)
@@ -351,3 +354,39 @@ def test_kkt_residuals_with_both_bounds_finite_and_a_slack_one() -> None:
     res = kkt_residuals(data, np.zeros(2), np.array([-0.5, 0.5]))
     assert res["complementarity"] == pytest.approx(1.0)
     assert res["dual_feasibility"] == 0.0
+
+
+def test_an_inaccurate_elastic_answer_is_used(cfg: SystemConfig, feeder: Feeder,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """The elastic solve's "solved inaccurate" is an answer (as for the hard solve): its setpoints are kept, not
+    replaced by the NaN of a solve without one."""
+    solver = _solver(cfg, feeder)
+    k = len(cfg.bess.nodes)
+    x = np.r_[np.full(k, -0.1), np.full(k, 0.05), np.zeros(64)]
+    inaccurate = types.SimpleNamespace(x=x, y=np.zeros(64),
+                                       info=types.SimpleNamespace(status="solved inaccurate", iter=7))
+    failed = types.SimpleNamespace(x=np.full(64, 2.0**31), y=np.zeros(64),
+                                   info=types.SimpleNamespace(status="primal infeasible", iter=25))
+    solver._hard = types.SimpleNamespace(update=lambda **kw: None, solve=lambda raise_error: failed)
+    monkeypatch.setattr(solver, "_solve_elastic", lambda data: inaccurate)
+    problem = period_problem(cfg, *static_injections(cfg), cfg.static.soc_initial * cfg.bess.energy_capacity_puh)
+    sol = solver.solve(problem)
+    assert sol.elastic and sol.status == "solved inaccurate"
+    np.testing.assert_array_equal(sol.p_pu, -0.1)
+    np.testing.assert_array_equal(sol.q_pu, 0.05)
+
+
+def test_the_elastic_solve_reports_a_problem_without_a_point_instead_of_raising(cfg: SystemConfig,
+                                                                                 feeder: Feeder) -> None:
+    """Energy rows that ask every battery for one and a half times its rating of discharge: no point meets the P,
+    Q and energy rows, which the elastic form keeps hard. The elastic solve says so in its status (and ``solve``
+    then answers NaN); it does not raise."""
+    solver = _solver(cfg, feeder)
+    k = len(cfg.bess.nodes)
+    data = solver.qp_data(period_problem(cfg, *static_injections(cfg),
+                                         cfg.static.soc_initial * cfg.bess.energy_capacity_puh))
+    upper = data.upper.copy()
+    upper[-k:] = -cfg.control.period_h * 1.5 * cfg.bess.p_max_pu  # -dT P <= -1.5 dT P_max: P >= 1.5 P_max
+    lower = np.minimum(data.lower, upper)
+    result = solver._solve_elastic(QpData(data.hessian, data.linear, data.constraints, lower, upper))
+    assert result.info.status not in ("solved", "solved inaccurate")

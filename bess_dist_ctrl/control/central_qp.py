@@ -100,15 +100,14 @@ class CentralizedSolver:
         f = np.r_[self.r_b.T @ problem.p_base + self.k_weight * self.period_h * (self.r_bb @ problem.energy_gap),
                   self.x_b.T @ problem.q_base]
         m = self.feeder.m
-        # the energy rows (-dT P, the change of E) widened to what the inverter limits allow: a battery that starts
-        # outside its range by more than one period at full rating is sent back at full rating (battery.power_bounds,
-        # as the plant and the agents clip it) instead of making the problem infeasible; no change for any other
+        # the energy rows (-dT P, the change of E over the period) are the P range of battery.power_bounds, the one
+        # copy of the rule the plant and the agents clip with: within the SoC range after the period (eq. 32) and the
+        # rating, and a battery that starts outside its range by more than one period at full rating sent back at
+        # full rating (its range as stated would make the problem infeasible)
         p_low, p_high = power_bounds(problem.p_max, problem.energy_puh, problem.energy_min, problem.energy_max,
                                      self.period_h)
-        lower = np.r_[np.full(m, problem.v_lower) - v_base, -problem.p_max, -problem.q_max,
-                      np.minimum(problem.energy_min - problem.energy_puh, -self.period_h * p_high)]
-        upper = np.r_[np.full(m, problem.v_upper) - v_base, problem.p_max, problem.q_max,
-                      np.maximum(problem.energy_max - problem.energy_puh, -self.period_h * p_low)]
+        lower = np.r_[np.full(m, problem.v_lower) - v_base, -problem.p_max, -problem.q_max, -self.period_h * p_high]
+        upper = np.r_[np.full(m, problem.v_upper) - v_base, problem.p_max, problem.q_max, -self.period_h * p_low]
         return QpData(self._hessian_full, f, self.constraints, lower, upper)
 
     def solve(self, problem: PeriodProblem) -> CentralSolution:
