@@ -275,9 +275,11 @@ class ZoneRound:
                     raise MessageRejected(topic, f"lacks boundary nodes {sorted(lacking)} adjacent to this zone")
                 self._complete_packets.add((neighbour, nodes))
             nu_bound, rho_bound = self.bounds.nu + self.limits.period_h * self.bounds.kappa, self.bounds.rho
-            if (max(map(abs, mm.nu_effective.tolist())) > nu_bound
-                    or max(map(abs, mm.rho.tolist())) > rho_bound):
-                raise MessageRejected(topic, "multipliers beyond the bounds of the problem "
+            # written as "not within" so that a NaN (every comparison with it false) is refused here too, not only
+            # by the message decode: a caller in the same process hands the machine objects, not checked bytes
+            if not (all(abs(v) <= nu_bound for v in mm.nu_effective.tolist())
+                    and all(abs(v) <= rho_bound for v in mm.rho.tolist())):
+                raise MessageRejected(topic, "multipliers beyond the bounds of the problem or not numbers "
                                       f"(|nu - dT kappa| <= {nu_bound:.3g}, |rho| <= {rho_bound:.3g})")
             if self.period >= 0 and mm.period > self.period + 1:  # stored until its period: keep that bounded
                 raise MessageRejected(topic, f"keyed to period {mm.period}, beyond the next one ({self.period + 1})")
