@@ -68,9 +68,12 @@ def _block_plan(layout: str, dims: cdr.Dims, allow_inf: tuple[str, ...]) -> tupl
     return tuple(slices), pos, np.concatenate(must_be_finite)
 
 
-# (layout, allow_inf) -> (the dims object last seen, its data dims, its block plan): the same layout's messages
-# decode to the very same dims tuple (cdr's plan cache), so an identity test skips hashing it for _block_plan
-_LAST_PLAN: dict[tuple[str, tuple[str, ...]], tuple[cdr.Dims, cdr.Dims, tuple | str]] = {}
+# (layout, allow_inf, id of a dims tuple) -> (that dims tuple, its data dims, its block plan): the messages of one
+# topic decode to the very same dims tuple (cdr's plan cache), so an identity test skips hashing it for
+# _block_plan; one entry per distinct layout and size (the zones of a container differ in size), the tuple kept so
+# that a reused id of a freed one cannot match
+_PLAN_OF_DIMS: dict[tuple[str, tuple[str, ...], int], tuple[cdr.Dims, cdr.Dims, tuple]] = {}
+_PLAN_OF_DIMS_MAX = 256
 _SUM = np.add.reduce
 
 
@@ -80,6 +83,7 @@ def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> Label
     ``msg`` is a Float64MultiArray (rclpy or rosbags), its serialised CDR bytes (``raw=True``
     subscriptions), or those bytes already decoded (:class:`cdr.ArrayView`, as a tag check leaves them).
     """
+    keep = True  # the dims come from cdr's plan cache: one tuple per layout and size
     if isinstance(msg, cdr.ArrayView):
         dims, data_offset, data = msg.dims, msg.data_offset, msg.data
     elif isinstance(msg, bytes | bytearray | memoryview):
@@ -88,13 +92,15 @@ def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> Label
         except MalformedCdrError as err:
             raise MessageRejected(topic, f"not a serialised Float64MultiArray: {err}") from err
         dims, data_offset, data = view.dims, view.data_offset, view.data
-    else:
+    else:  # a message object: its dims are a new tuple every time, not worth keeping a plan for
         dims = tuple((d.label, int(d.size), int(d.stride)) for d in msg.layout.dim)
         data_offset, data = msg.layout.data_offset, np.asarray(msg.data, dtype=float)
+        keep = False
     allow = allow_inf if isinstance(allow_inf, tuple) else tuple(allow_inf)
-    last = _LAST_PLAN.get((layout, allow))
-    if last is not None and last[0] is dims:
-        data_dims, plan = last[1], last[2]
+    key = (layout, allow, id(dims))
+    seen = _PLAN_OF_DIMS.get(key)
+    if seen is not None and seen[0] is dims:
+        data_dims, plan = seen[1], seen[2]
     else:
         data_dims = cdr.without_tags(dims)
         plan = None
@@ -105,7 +111,10 @@ def decode(layout: str, msg, topic: str, allow_inf: Iterable[str] = ()) -> Label
         plan = _block_plan(layout, data_dims, allow)
         if isinstance(plan, str):
             raise MessageRejected(topic, plan)
-        _LAST_PLAN[(layout, allow)] = (dims, data_dims, plan)
+        if keep:
+            if len(_PLAN_OF_DIMS) >= _PLAN_OF_DIMS_MAX:
+                _PLAN_OF_DIMS.clear()
+            _PLAN_OF_DIMS[key] = (dims, data_dims, plan)
     slices, _, must_be_finite = plan
     if data_offset != 0:
         raise MessageRejected(topic, f"layout data_offset is {data_offset}, expected 0")

@@ -112,3 +112,18 @@ def test_a_genuinely_tagged_packet_is_still_checked_after_its_tag(tmp_path):
         assert good.boundary_nodes == [4, 5]
         with pytest.raises(MessageRejected, match="NaN"):
             Multipliers.from_msg(receiver.verify(topic, tagged(math.nan), "bess_ctrl_9"), topic, NODES)
+
+
+def test_layouts_of_several_sizes_alternating_are_each_checked():
+    """One plan per layout and size (the zones of a container receive measurements of different sizes): a
+    malformed packet of either size is refused right after accepted ones of both."""
+    small, large = GOOD, _measurement(zone_nodes=[4, 5, 6, 7], bus_voltage_pu=np.full(4, 1.02),
+                                      p_base_pu=np.zeros(4), q_base_pu=np.zeros(4)).to_cdr()
+    for raw, voltage_at in ((small, VOLTAGE_AT), (large, 3 + 4)):
+        assert ZoneMeasurement.from_msg(small, TOPIC, NODES).zone_nodes == [29, 30, 31]
+        assert ZoneMeasurement.from_msg(large, TOPIC, NODES).zone_nodes == [4, 5, 6, 7]
+        with pytest.raises(MessageRejected, match="NaN"):
+            ZoneMeasurement.from_msg(_with_value(raw, voltage_at, math.nan), TOPIC, NODES)
+        view = cdr.decode(raw)
+        with pytest.raises(MessageRejected, match="wrong length"):
+            ZoneMeasurement.from_msg(cdr.encode(view.dims, view.data[:-1]), TOPIC, NODES)

@@ -261,9 +261,10 @@ def run_day(cfg: SystemConfig, mode: str, plant_model: str = "lindistflow", prog
     start = time.perf_counter()
     for t in range(periods):
         soc[t] = runner.plant.soc
-        if soc_weight_k is not None and soc_weight_k(t) != k_in_force:
-            k_in_force = soc_weight_k(t)
-            runner.retune(retuned(cfg, {"soc_weight_k": k_in_force}))  # type: ignore[union-attr]
+        k_t = k_in_force if soc_weight_k is None else soc_weight_k(t)
+        if k_t != k_in_force:
+            k_in_force = k_t
+            runner.retune(retuned(cfg, {"soc_weight_k": k_t}))  # type: ignore[union-attr]
         outcome = runner.run_period()
         v = outcome.measurement.voltage_pu
         out["p"][t], out["q"][t], voltage[t] = outcome.p_pu, outcome.q_pu, v

@@ -30,6 +30,7 @@ import numpy as np
 
 from bess_dist_ctrl.control.inprocess import AGENTS, KERNELS, DayRun, PeriodOutcome, run_day, run_static
 from grid_sim_node.choices import (
+    AS_CONFIGURED,
     CASES,
     CENTRALIZED,
     DISTRIBUTED,
@@ -53,8 +54,6 @@ DAY_MODES = {"no_bess": NONE, CENTRALIZED: CENTRALIZED, DISTRIBUTED: DISTRIBUTED
 
 def _violation_fraction(cfg: SystemConfig, voltage: np.ndarray) -> float:
     return float(outside_band(voltage, cfg.v_lower_pu, cfg.v_upper_pu).mean())
-
-
 
 
 def _distflow_loss(cfg: SystemConfig, feeder: Feeder, outcome: PeriodOutcome) -> float:
@@ -217,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="print the summary as one JSON object (default: a line of figures per mode)")
     parser.add_argument("--plant", choices=PLANT_MODELS, default="lindistflow",
                         help="the plant's power flow (default lindistflow)")
-    parser.add_argument("--variant", choices=VARIANTS, default="config",
+    parser.add_argument("--variant", choices=VARIANTS, default=AS_CONFIGURED,
                         help="stressed: every PV at cases.stressed.pv_scale times its rating")
     parser.add_argument("--config", type=Path, default=None, help="system.yaml to use (default: config/system.yaml)")
     parser.add_argument("--out", type=Path, default=None, help="directory for CSV time series")
@@ -246,22 +245,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.k_sweep is not None and args.soc_target is not None:
         print("error: --k-sweep and --soc-target are two different studies; give one", file=sys.stderr)
         return 2
-    if args.case == "static":
-        summary = static_study(cfg, args.plant, args.out, kernel=args.kernel)
-    elif args.k_sweep is not None:
-        try:
+    try:
+        if args.case == "static":
+            summary = static_study(cfg, args.plant, args.out, kernel=args.kernel)
+        elif args.k_sweep is not None:
             summary = k_sweep_study(cfg, args.plant, args.k_sweep, args.periods, args.kernel)
-        except ConfigError as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 2
-    else:
-        try:
+        else:
             summary = day_study(cfg, args.plant, args.out, progress=not args.quiet, periods=args.periods,
                                 kernel=args.kernel, soc_target=None if args.soc_target is None
-                                else (args.soc_target[0], args.soc_target[1]))
-        except ConfigError as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 2
+                                else tuple(args.soc_target))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     summary["variant"] = args.variant
     print(json.dumps(summary) if args.json else _readable(summary))
     return 0
