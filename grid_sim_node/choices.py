@@ -24,6 +24,7 @@ def plant_mode(study_mode: str) -> str:
     """The plant's round mode of a study mode (both zone step rules answer distributed rounds)."""
     return DISTRIBUTED if study_mode in ZONE_MODES else study_mode
 
+
 AS_CONFIGURED = "config"
 STRESSED = "stressed"
 VARIANTS = (AS_CONFIGURED, STRESSED)  # the system file as it is; every PV at cases.stressed.pv_scale x its rating
