@@ -202,11 +202,11 @@ def test_centralised_optimum_is_a_kkt_point_of_the_nodal_formulation_with_the_ex
 # together and the per-node steps add up (setpoint gap 1e-2 p.u. after 3000 iterations). Found by issue 11; fixed by
 # control.voltage_step_scale (docs/derivation.md), and these two points are what shows it.
 # noon_full_batteries (the paper's static case with every battery at its SoC ceiling, found by the property tests at
-# a neighbouring point): the config's 300 iterations end unconverged with a setpoint gap of 0.076 p.u.; 1000 times
-# tighter thresholds converge only after 1001 iterations (to 1.9e-5 p.u.). From a cold start only: the day's warm
-# start and momentum carried across minutes are not tried here. A controller defect, strict, so the day it is fixed
-# this test says so.
-NOT_CONVERGING = {"noon_full_batteries"}
+# a neighbouring point) is reached, but slowly: from a cold start the config's stop rule is met only at iteration
+# 437, past the config's cap of 300 (setpoint gap 0.076 p.u. there), and the gap stays below 1e-4 p.u. only from
+# iteration 737 (docs/derivation.md, "Towards 50 iterations"). A convergence-speed defect (issue 12, item 4), strict,
+# so the day it is fixed this test says so. The day's warm start and momentum carried across minutes are not tried.
+SLOW_FROM_COLD = {"noon_full_batteries"}
 
 
 def _tighter(cfg: SystemConfig) -> SystemConfig:
@@ -218,20 +218,19 @@ def _tighter(cfg: SystemConfig) -> SystemConfig:
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(
-    strict=True, reason="distributed dual ascent too slow with every battery full at noon")) if n in NOT_CONVERGING
-    else n for n in CASES])
-def test_distributed_controller_reaches_the_centralised_optimum(name, points, feeder):
+    strict=True, reason="cold start: the stop rule is met only past the iteration cap (issue 12, item 4)"))
+    if n in SLOW_FROM_COLD else n for n in CASES])
+def test_distributed_controller_meets_the_stop_rule_within_the_cap_and_holds_the_band(name, points, feeder):
+    """With the config's stop rule: converged within the config's iteration cap, and inside the band (held at a
+    binding limit) up to what a setpoint error of the stop rule's primal residual moves a voltage."""
     point = points[name]
     cfg = point.cfg
-    central = _central(point, feeder)
-    # with the config's stop rule: converged, and inside the band (held at a binding limit) up to what a setpoint
-    # error of the stop rule's primal residual moves a voltage
     qp = nq.build(cfg, point.p_base, point.q_base, point.energy_puh)
     k = len(cfg.bess.nodes)
     reach = np.max(np.abs(qp.block(nq.complete(qp, np.ones(k), np.ones(k)) - nq.complete(qp, np.zeros(k),
                                                                                        np.zeros(k)), "v")))
     dist = _distributed(point, feeder)
-    assert dist.converged
+    assert dist.converged and dist.iterations <= cfg.control.max_iterations
     v = dist.measurement.voltage_pu[1:]  # the band is on the non-root nodes
     tol = reach * cfg.control.stop_primal_residual_pu
     assert cfg.v_lower_pu - tol < v.min() and v.max() < cfg.v_upper_pu + tol, (v.min(), v.max(), tol)
@@ -239,8 +238,15 @@ def test_distributed_controller_reaches_the_centralised_optimum(name, points, fe
         assert v.max() > cfg.v_upper_pu - tol
     if "v_lower" in CASES[name][1]:
         assert v.min() < cfg.v_lower_pu + tol
-    # with a tighter stop rule: the same point as the centralised solution
-    tight = _tighter(cfg)
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_distributed_controller_reaches_the_centralised_optimum(name, points, feeder):
+    """With the stop thresholds a thousand times tighter and ten times the cap: the centralised solution, every
+    point (noon_full_batteries included: 1001 iterations)."""
+    point = points[name]
+    central = _central(point, feeder)
+    tight = _tighter(point.cfg)
     dist = _distributed(dataclasses.replace(point, cfg=tight), feeder)
     assert dist.converged
     gap = max(np.abs(dist.p_pu - central.p_pu).max(), np.abs(dist.q_pu - central.q_pu).max())
