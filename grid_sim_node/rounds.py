@@ -158,8 +158,8 @@ class PlantRoundSettings:
         if self.mode not in PLANT_MODES:
             raise ProtocolError(f"plant mode {self.mode!r} unknown; expected one of {PLANT_MODES}")
         if not (self.resend_after_s > 0.0 and self.round_deadline_s > 0.0 and self.period_budget_s > 0.0):
-            raise ProtocolError(f"resend_after_s {self.resend_after_s} and round_deadline_s {self.round_deadline_s} "
-                                "must be positive")
+            raise ProtocolError(f"resend_after_s {self.resend_after_s}, round_deadline_s {self.round_deadline_s} and "
+                                f"period_budget_s {self.period_budget_s} must be positive")
 
     def with_live(self, cfg: SystemConfig, **seconds: float) -> PlantRoundSettings:
         """These settings with the live parameters of ``cfg`` (voltage band, SoC weight, stop rule; see
@@ -218,7 +218,7 @@ class PlantRound:
         self._voltage = np.ones(settings.n_nodes)  # the last measured node voltages (fallback's input)
         self._optimum: PeriodOptimum | None = None  # the centralised optimum of the period under way
         self.late_optima = 0  # optima that arrived after their period closed (its summary has no gap)
-        self._last: tuple[np.ndarray, np.ndarray, PlantMeasurement] | None = None
+        self._last: PlantMeasurement | None = None  # of the last round applied
 
     # --- events ------------------------------------------------------------------------------------
     def begin_period(self, now_s: float = 0.0) -> list[Action]:
@@ -258,7 +258,7 @@ class PlantRound:
             actions += self._measurements(0, measurement)
             actions += self._try_round(now_s)
         else:
-            actions += self._close(0, zeros, zeros, self.plant.measure(zeros, zeros), converged=True)
+            actions += self._close(0, self.plant.measure(zeros, zeros), converged=True)
         return actions
 
     def retune(self, settings: PlantRoundSettings) -> None:
@@ -319,7 +319,7 @@ class PlantRound:
         """Deadline check: a round open longer than ``round_deadline_s`` closes with what it has; before that,
         every ``resend_after_s`` its opening messages go out again."""
         if self.open and now_s - self.period_opened_s >= self.settings.period_budget_s:
-            return self._close_on_time(now_s)
+            return self._close_on_time()
         if not self.open or not self._awaited:
             return []
         waited = now_s - self._opened_s
@@ -350,11 +350,11 @@ class PlantRound:
         self._awaited.discard(bess_node)
         return self._try_round(now_s)
 
-    def _close_on_time(self, now_s: float) -> list[Action]:
+    def _close_on_time(self) -> list[Action]:
         """Real-time pacing: the period's time is up. The setpoints of the last round applied stand
         (not converged); if no round was applied yet, the BESS still awaited go to fallback."""
         if self._last is not None and self.settings.mode == DISTRIBUTED:
-            return self._close(self.iteration - 1, *self._last, converged=False)
+            return self._close(self.iteration - 1, self._last, converged=False)
         missed = tuple(sorted(self._awaited))
         self.fallback.update(missed)
         self._fell_back.update(missed)
@@ -362,7 +362,7 @@ class PlantRound:
         p, q = self._round_setpoints()
         done = self.iteration - 1 if self.settings.mode == DISTRIBUTED else 1
         actions: list[Action] = [DeadlineMissed(self.period, self.iteration, missed)] if missed else []
-        return actions + self._close(done, p, q, self.plant.measure(p, q), converged=False)
+        return actions + self._close(done, self.plant.measure(p, q), converged=False)
 
     # --- the round ---------------------------------------------------------------------------------
     def _try_round(self, now_s: float) -> list[Action]:
@@ -371,16 +371,16 @@ class PlantRound:
         got, k = self._got, self.iteration
         p, q = self._round_setpoints()
         if self.settings.mode == CENTRALIZED:
-            return self._close(1, p, q, self.plant.measure(p, q), converged=not self.fallback)
+            return self._close(1, self.plant.measure(p, q), converged=not self.fallback)
         stop = self.settings.stop
         if k > 1:
             converged = all(b not in got or stop.met(got[b].max_voltage_change_pu, got[b].primal_residual_pu)
                             for b in self.bess_nodes)
             if converged or k - 1 >= stop.max_iterations:
                 assert self._last is not None
-                return self._close(k - 1, *self._last, converged=converged)
+                return self._close(k - 1, self._last, converged=converged)
         measurement = self.plant.measure(p, q)
-        self._last = (p, q, measurement)
+        self._last = measurement
         self._voltage = measurement.voltage_pu
         actions = self._measurements(k, measurement)
         self.iteration = k + 1
@@ -422,8 +422,7 @@ class PlantRound:
                                                    flow.loss_eq13_pu, flow.loss_physical_pu,
                                                    self.plant.regulation_cost_pu(measurement.applied.p_pu)))
 
-    def _close(self, iterations: int, p: np.ndarray, q: np.ndarray, measurement: PlantMeasurement,
-               converged: bool) -> list[Action]:
+    def _close(self, iterations: int, measurement: PlantMeasurement, converged: bool) -> list[Action]:
         """End the period with ``measurement`` applied: advance the BESS, summarise, maybe end the case."""
         t, s, plant = self.period, self.settings, self.plant
         actions: list[Action] = []

@@ -22,6 +22,7 @@ Step rules:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -347,7 +348,7 @@ class ZoneAgent:
         dv = np.inf if self._v_prev is None else float(np.max(np.abs(v - self._v_prev)))
         self._v_prev = v
         free = self._free
-        residual = max(
+        terms = (
             float(np.max(np.abs(it.p_pu[free]), initial=0.0)),
             float(np.max(np.abs(it.q_pu[free]), initial=0.0)),
             float(np.max(grad[:2 * nz])),
@@ -357,6 +358,9 @@ class ZoneAgent:
             grad[6 * nz + 1] / data.period_h,
             0.0,
         )
+        # Python's max keeps a NaN only where it comes first; a NaN anywhere (a non-finite input handed over in
+        # process) must not pass for converged, so the sum, NaN if any term is, decides
+        residual = max(terms) if not math.isnan(sum(terms)) else math.nan
         if residual > self.rule.divergence_residual_pu and self._step_factor == 1.0:
             # far outside anything the problem allows: a wrong input (or a neighbour restarted cold) has
             # knocked the ascent out of the region where the tuned steps converge. Halve them for the rest
