@@ -10,7 +10,7 @@ Arrays come in two lengths:
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -19,17 +19,17 @@ _REDUCED_OFFSET = 2  # node number of reduced index 0
 _FULL_OFFSET = 1  # node number of full index 0
 
 
-def reduced_index(nodes: Iterable[int] | np.ndarray | int) -> np.ndarray:
+def reduced_index(nodes: Sequence[int] | np.ndarray | int) -> np.ndarray:
     """Reduced index (into injection and branch arrays) of node numbers ``nodes`` (root excluded)."""
     return np.asarray(nodes, dtype=np.int64) - _REDUCED_OFFSET
 
 
-def full_index(nodes: Iterable[int] | np.ndarray | int) -> np.ndarray:
+def full_index(nodes: Sequence[int] | np.ndarray | int) -> np.ndarray:
     """Index into a full per-node array (voltages) of node numbers ``nodes``."""
     return np.asarray(nodes, dtype=np.int64) - _FULL_OFFSET
 
 
-def node_numbers(reduced: Iterable[int] | np.ndarray) -> list[int]:
+def node_numbers(reduced: Sequence[int] | np.ndarray) -> list[int]:
     """Node numbers of reduced indices."""
     return [int(k) + _REDUCED_OFFSET for k in np.asarray(reduced).ravel()]
 

@@ -332,7 +332,8 @@ class BatchedZones:
         np.subtract(np.abs(pq_b, out=per_zone[1:3]), self._pq_max, out=per_zone[1:3])
         np.divide(g[4 * n + 2 * z:].reshape(2, z), h, out=per_zone[3:5])
         residual = np.maximum.reduce(per_zone, axis=0)
-        if self._watch and np.maximum.reduce(residual) > self.rule.divergence_residual_pu:
+        # per zone, as each agent tests its own (a NaN residual in one zone must not hide another's)
+        if self._watch and (residual > self.rule.divergence_residual_pu).any():
             self._back_off(residual)
         return dv, residual
 
