@@ -553,13 +553,32 @@ def test_a_non_finite_command_is_replaced_as_the_agents_do(cfg: SystemConfig, fe
 
 def test_a_non_finite_command_at_one_bess_leaves_the_other_zones_back_off_as_the_agents(cfg: SystemConfig,
                                                                                          feeder: Feeder) -> None:
-    """The same start (BESS 27's residual is NaN in both codes): BESS 25's zone, next to it, is knocked far out in
-    the second round and must halve its steps in both ("the divergence back-off per zone", the module docstring).
-    Found by this campaign: the kernel tested the largest residual, NaN, so no zone backed off."""
+    """The same start (BESS 27's residual is inf in both codes): the zones back off as the agents do ("the
+    divergence back-off per zone", the module docstring). (The kernel's residual there was NaN: it excluded the
+    BESS nodes from the free nodes' term by adding -inf, and inf - inf is NaN.)"""
     agents, batch, plant = _non_finite_at_27(cfg, feeder)
     with np.errstate(invalid="ignore"):
         gap = _steps(agents, batch, plant, 3)
-    assert np.array_equal(batch.backoffs, [a.backoffs for a in agents]) and gap < BATCH_TOL
+    assert np.array_equal(batch.backoffs, [a.backoffs for a in agents]) and batch.backoffs.sum() >= 1
+    assert gap < BATCH_TOL
+
+
+def test_one_zones_nan_residual_does_not_hide_another_zones_back_off(cfg: SystemConfig, feeder: Feeder) -> None:
+    """A NaN base Q at BESS 27 (its residual NaN from the first update) and a base P of 50 p.u. at BESS 9 (its zone
+    far outside the problem, residual far above ``divergence_residual_pu``): zone 9 halves its steps, in both codes.
+    Found by the batched campaign: the kernel tested only the largest residual, NaN, so no zone backed off."""
+    agents, batch = _agents_and_batch(cfg, feeder)
+    plant = Plant(cfg, feeder, "lindistflow", 0.5)
+    p, q = static_injections(cfg)
+    plant.set_operating_point(p, q)
+    p_bad, q_bad = p.copy(), q.copy()
+    p_bad[reduced_index(9)], q_bad[reduced_index(27)] = 50.0, np.nan
+    _begin(cfg, agents, batch, p_bad, q_bad, plant.energy_puh)
+    with np.errstate(invalid="ignore"):
+        _steps(agents, batch, plant, 1)
+    expected = [1 if a.model.zone_id == BESS_NODES.index(9) else 0 for a in agents]
+    assert [a.backoffs for a in agents] == expected
+    assert batch.backoffs.tolist() == expected
 
 
 def test_a_nan_minimiser_never_meets_the_stop_rule(cfg: SystemConfig, feeder: Feeder) -> None:

@@ -109,7 +109,6 @@ class BatchedZones:
         is_bess = np.zeros(n, dtype=bool)
         is_bess[self.bess] = True
         self.free = np.flatnonzero(~is_bess)
-        self._free_floor = np.where(is_bess, -np.inf, 0.0)  # added to |P|, |Q|: only free nodes count
         # scalars every zone shares (one period problem per feeder)
         lim0 = limits[0]
         shared = (lim0.k_weight, lim0.period_h, lim0.v_lower, lim0.v_upper)
@@ -326,7 +325,9 @@ class BatchedZones:
             dv = np.maximum.reduceat(np.abs(v - self._v_prev), self._starts)
         self._v_prev = v
         abs_pq = np.abs(pq)
-        node = np.maximum(np.maximum(g[:n], g[n:2 * n]), np.maximum(abs_pq[0], abs_pq[1]) + self._free_floor)
+        free_pq = np.maximum(abs_pq[0], abs_pq[1])
+        free_pq[self.bess] = -np.inf  # only the free nodes' |P|, |Q| (set, not added: an infinite one stays inf)
+        node = np.maximum(np.maximum(g[:n], g[n:2 * n]), free_pq)
         per_zone = self._per_zone  # rows: the zone's nodes, |P_b| - P_max, |Q_b| - Q_max, the energy bounds / dT, 0
         np.maximum.reduceat(node, self._starts, out=per_zone[0])
         np.subtract(np.abs(pq_b, out=per_zone[1:3]), self._pq_max, out=per_zone[1:3])

@@ -359,8 +359,8 @@ class ZoneAgent:
             0.0,
         )
         # Python's max keeps a NaN only where it comes first; a NaN anywhere (a non-finite input handed over in
-        # process) must not pass for converged, so the sum, NaN if any term is, decides
-        residual = max(terms) if not math.isnan(sum(terms)) else math.nan
+        # process) must not pass for converged
+        residual = math.nan if any(map(math.isnan, terms)) else max(terms)
         if residual > self.rule.divergence_residual_pu and self._step_factor == 1.0:
             # far outside anything the problem allows: a wrong input (or a neighbour restarted cold) has
             # knocked the ascent out of the region where the tuned steps converge. Halve them for the rest
