@@ -48,6 +48,18 @@ def stop_bringup(proc: subprocess.Popen) -> None:
         proc.communicate(timeout=60)
 
 
+def bringup_failed(proc: subprocess.Popen, what: str) -> str:
+    """The message of a test that gave up on a running bringup: ``what``, and bringup's exit code and the end of its
+    stderr (it is stopped first, so that its log is complete)."""
+    if proc.poll() is None:
+        proc.send_signal(2)
+    try:
+        _out, err = proc.communicate(timeout=60)
+    except (subprocess.TimeoutExpired, ValueError):  # still running, or its pipes already read
+        err = ""
+    return f"{what} (bringup exited {proc.returncode}):\n{(err or '')[-4000:]}"
+
+
 def start_bringup(bag: Path, mode: str, case: str = "static", env: dict[str, str] | None = None,
                   extra: list[str] | None = None) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "bess_dist_ctrl.bringup", "--mode", mode, "--case", case, "--bag", str(bag),

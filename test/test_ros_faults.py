@@ -11,7 +11,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_helpers import ROOT, Probe, keystore, read_bag, ros_env, start_bringup, stop_bringup, wait_active
+from ros_helpers import (
+    ROOT,
+    Probe,
+    bringup_failed,
+    keystore,
+    read_bag,
+    ros_env,
+    start_bringup,
+    stop_bringup,
+    wait_active,
+)
 
 from bess_dist_ctrl.ros.bringup import ZONE_MODULE, node_command
 from bess_msgs_py.messages import PeriodSummary
@@ -55,7 +65,7 @@ def test_a_controller_killed_with_sigkill_and_started_again_rejoins_and_the_feed
     probe = Probe(env)
     fresh = None
     try:
-        assert wait_active(probe, "/grid_sim"), "the plant never became active"
+        assert wait_active(probe, "/grid_sim"), bringup_failed(proc, "the plant never became active")
         time.sleep(3.0)  # into the case
         os.kill(_pid_of("bess_ctrl_21", env["ROS_DOMAIN_ID"]), signal.SIGKILL)
         time.sleep(4.0)  # dead for a while: its BESS must fall back and the periods must go on
@@ -132,7 +142,7 @@ def test_a_recorder_killed_with_sigkill_leaves_a_bag_the_recover_command_makes_r
     proc = start_bringup(bag, "distributed", case="day", env=env)
     probe = Probe(env)
     try:
-        assert wait_active(probe, "/grid_sim"), "the plant never became active"
+        assert wait_active(probe, "/grid_sim"), bringup_failed(proc, "the plant never became active")
         time.sleep(6.0)  # well past two flush intervals (recorder.yaml: flush_interval_s 2.0)
         killed_at_ns = time.time_ns()
         os.kill(_pid_of("recorder", env["ROS_DOMAIN_ID"]), signal.SIGKILL)
@@ -187,7 +197,7 @@ def test_forged_unsigned_replayed_and_impersonating_packets_over_dds_are_rejecte
         return Authenticator.load(directory, node).sign(topic, *message.dims_and_data(), [receiver])
 
     try:
-        assert wait_active(probe, "/grid_sim"), "the plant never became active"
+        assert wait_active(probe, "/grid_sim"), bringup_failed(proc, "the plant never became active")
         end = time.monotonic() + 60
         while proc.poll() is None and time.monotonic() < end:
             sp = Setpoint(0, 1, 0.0, 0.2, 0.05, 0.0, 0.0)

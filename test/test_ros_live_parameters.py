@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from ros_helpers import Probe, read_bag, ros_env, start_bringup, stop_bringup, wait_active
+from ros_helpers import Probe, bringup_failed, read_bag, ros_env, start_bringup, stop_bringup, wait_active
 
 from bess_msgs_py.messages import PeriodSummary
 
@@ -23,7 +23,7 @@ def test_a_narrower_band_set_live_is_refused_when_bad_applied_next_period_when_g
     probe = Probe(env)
     nodes = ["/grid_sim", *(f"/bess_ctrl_{b}" for b in cfg.bess.nodes)]
     try:
-        assert wait_active(probe, "/grid_sim"), "the plant never became active"
+        assert wait_active(probe, "/grid_sim"), bringup_failed(proc, "the plant never became active")
         ok, reason = probe.set_parameters("/bess_ctrl_9", {"v_upper_pu": 0.9})  # below the lower limit
         assert not ok and "lower < upper" in reason, reason
         ok, reason = probe.set_parameters("/grid_sim", {"resend_after_s": 5.0})  # beyond the round deadline
