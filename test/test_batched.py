@@ -11,52 +11,31 @@ import dataclasses
 
 import numpy as np
 import pytest
+from kernelfixtures import agents_and_kernel, begin_period
 
 from bess_dist_ctrl.control.batched import BatchedRunner, BatchedZones, _LinearResponse
-from bess_dist_ctrl.control.dual_ascent import ZoneAgent, ZoneLimits
+from bess_dist_ctrl.control.dual_ascent import ZoneAgent
 from bess_dist_ctrl.control.inprocess import (
     ModeRunner,
     mode_runner,
     neighbour_packets,
     run_day,
     run_static,
-    step_rule,
 )
-from bess_dist_ctrl.control.problem import period_problem
-from bess_dist_ctrl.control.rounds import DualBounds, zone_period_data
 from bess_dist_ctrl.studies.study import day_study, static_study
 from grid_sim_node.choices import DAY
 from grid_sim_node.config import ConfigError, SystemConfig
 from grid_sim_node.feeder import Feeder, synthetic_system
 from grid_sim_node.plant import Plant
 from grid_sim_node.scenario import case_injections, injections, static_injections
-from grid_sim_node.zones import build_zone_models
 
 TOL = 1e-12
-
-
-def _pair(cfg: SystemConfig, feeder: Feeder, mode: str, dense_below: int | None = None
-          ) -> tuple[list[ZoneAgent], BatchedZones]:
-    models = build_zone_models(cfg, feeder)
-    rule = step_rule(cfg, mode)
-    bounds = DualBounds.from_config(cfg, feeder)
-    agents = []
-    for m in models:
-        agent = ZoneAgent(m, rule)
-        agent.set_dual_box(bounds.theta, bounds.nu, bounds.rho, bounds.kappa)
-        agents.append(agent)
-    kwargs = {} if dense_below is None else {"dense_below": dense_below}
-    batched = BatchedZones(models, rule, [ZoneLimits.from_config(m, cfg) for m in models], bounds, **kwargs)
-    return agents, batched
 
 
 def _lockstep(cfg: SystemConfig, feeder: Feeder, agents: list[ZoneAgent], batched: BatchedZones, plant: Plant,
               iterations: int) -> dict[str, float]:
     """Run both for one period in lock step, the plant measuring the agents' setpoints; return the largest gaps."""
-    problem = period_problem(cfg, plant.p_base, plant.q_base, plant.energy_puh)
-    for agent in agents:
-        agent.begin_period(zone_period_data(agent.model, problem))
-    batched.begin_period(plant.p_base, plant.q_base, plant.energy_puh)
+    begin_period(cfg, agents, batched, plant.p_base, plant.q_base, plant.energy_puh)
     gaps = dict.fromkeys(("setpoint", "minimiser", "multipliers", "figures"), 0.0)
     for _ in range(iterations):
         packets = neighbour_packets(agents)
@@ -87,7 +66,7 @@ def _lockstep(cfg: SystemConfig, feeder: Feeder, agents: list[ZoneAgent], batche
 def test_iterates_equal_the_agents_over_two_periods(cfg: SystemConfig, feeder: Feeder, mode: str,
                                                     momentum_kept: bool) -> None:
     cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, momentum_across_periods=momentum_kept))
-    agents, batched = _pair(cfg, feeder, mode)
+    agents, batched = agents_and_kernel(cfg, feeder, mode)
     plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
     plant.set_operating_point(*static_injections(cfg))
     gaps = _lockstep(cfg, feeder, agents, batched, plant, 150)
@@ -100,7 +79,7 @@ def test_iterates_equal_the_agents_over_two_periods(cfg: SystemConfig, feeder: F
 
 def test_sparse_operators_equal_the_agents(cfg: SystemConfig, feeder: Feeder) -> None:
     """The sparse path that large feeders take, on IEEE 37."""
-    agents, batched = _pair(cfg, feeder, "distributed", dense_below=0)
+    agents, batched = agents_and_kernel(cfg, feeder, "distributed", dense_below=0)
     assert not isinstance(batched._minimiser, np.ndarray)
     plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
     plant.set_operating_point(*static_injections(cfg))
@@ -110,7 +89,7 @@ def test_sparse_operators_equal_the_agents(cfg: SystemConfig, feeder: Feeder) ->
 
 def test_divergence_back_off_equals_the_agents(cfg: SystemConfig, feeder: Feeder) -> None:
     """A multiplier far out of place (a forged packet's effect) halves one zone's steps in both codes alike."""
-    agents, batched = _pair(cfg, feeder, "distributed")
+    agents, batched = agents_and_kernel(cfg, feeder, "distributed")
     plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
     plant.set_operating_point(*static_injections(cfg))
     _lockstep(cfg, feeder, agents, batched, plant, 30)

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
+from configfixtures import copy_config, edit_system_file
 
 from grid_sim_node.config import CONFIG_DIR, ConfigError, load_system
 
@@ -56,18 +55,6 @@ def test_modified_feeder_has_about_30_percent_overvoltage_in_the_static_case(cfg
     assert 0.27 <= (v > 1.05).mean() <= 0.33
 
 
-def _copy_config(tmp_path: Path) -> Path:
-    for name in ("system.yaml", "feeder_ieee37.csv", "profiles_1min.csv"):
-        shutil.copy(CONFIG_DIR / name, tmp_path / name)
-    return tmp_path / "system.yaml"
-
-
-def _edit(path: Path, edit) -> None:
-    tree = yaml.safe_load(path.read_text())
-    edit(tree)
-    path.write_text(yaml.safe_dump(tree))
-
-
 @pytest.mark.parametrize(("edit", "field"), [
     (lambda t: t["bess"].pop("p_max_mw"), "bess.p_max_mw"),
     (lambda t: t["pv"].__setitem__("nodes", [11, 99]), "pv.nodes"),
@@ -82,8 +69,8 @@ def _edit(path: Path, edit) -> None:
     (lambda t: t["control"].__setitem__("period_s", 420.0), "control.period_s"),  # 7 min do not tile a day
 ])
 def test_bad_config_is_refused_naming_the_field(tmp_path, edit, field):
-    path = _copy_config(tmp_path)
-    _edit(path, edit)
+    path = copy_config(tmp_path)
+    edit_system_file(path, edit)
     with pytest.raises(ConfigError) as err:
         load_system(path)
     assert err.value.field.startswith(field)
@@ -92,7 +79,7 @@ def test_bad_config_is_refused_naming_the_field(tmp_path, edit, field):
 
 def _set_bus_table_cell(tmp_path: Path, line: int, column: str, value: str) -> Path:
     """Copy the config into ``tmp_path`` with one cell of the bus table replaced; return system.yaml."""
-    path = _copy_config(tmp_path)
+    path = copy_config(tmp_path)
     table = tmp_path / "feeder_ieee37.csv"
     lines = table.read_text().splitlines()
     col = lines[0].split(",").index(column)
@@ -113,7 +100,7 @@ def test_bad_bus_table_cell_is_refused_naming_file_and_field(tmp_path, line, col
 
 
 def test_profile_of_wrong_length_is_refused(tmp_path):
-    path = _copy_config(tmp_path)
+    path = copy_config(tmp_path)
     prof = tmp_path / "profiles_1min.csv"
     prof.write_text("\n".join(prof.read_text().splitlines()[:-10]) + "\n")
     with pytest.raises(ConfigError) as err:
@@ -133,8 +120,8 @@ def test_control_period_is_honoured_profiles_resampled_and_a_day_has_its_periods
     from bess_dist_ctrl.control.inprocess import run_day
     from bess_msgs_py.protocol import stamp_s
 
-    path = _copy_config(tmp_path)
-    _edit(path, lambda t: t["control"].__setitem__("period_s", period_s))
+    path = copy_config(tmp_path)
+    edit_system_file(path, lambda t: t["control"].__setitem__("period_s", period_s))
     other = load_system(path)
     per_day = round(86400 / period_s)
     assert other.periods_per_day == other.case_periods("day") == per_day

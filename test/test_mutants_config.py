@@ -12,7 +12,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from configfixtures import copy_config, edit_system_file
 
 from bess_msgs_py.errors import ConfigError
 from grid_sim_node import config as config_module
@@ -36,12 +36,6 @@ from grid_sim_node.config import (
 )
 
 Edit = Callable[[dict[str, Any]], object]
-
-
-def _copy(tmp_path: Path) -> Path:
-    for name in ("system.yaml", "feeder_ieee37.csv", "profiles_1min.csv"):
-        shutil.copy(CONFIG_DIR / name, tmp_path / name)
-    return tmp_path / "system.yaml"
 
 
 def _set(path: str, value: object) -> Edit:
@@ -68,11 +62,8 @@ def _drop(path: str) -> Edit:
 
 
 def _load_edited(tmp_path: Path, *edits: Edit) -> tuple[Path, SystemConfig]:
-    path = _copy(tmp_path)
-    tree = yaml.safe_load(path.read_text())
-    for edit in edits:
-        edit(tree)
-    path.write_text(yaml.safe_dump(tree))
+    path = copy_config(tmp_path)
+    edit_system_file(path, *edits)
     return path, load_system(path)
 
 
@@ -375,7 +366,7 @@ def test_a_profile_file_that_cannot_be_read_is_refused_naming_it(tmp_path: Path)
 
 
 def _bus_table(tmp_path: Path, edit: Callable[[list[list[str]]], list[list[str]]]) -> ConfigError:
-    path = _copy(tmp_path)
+    path = copy_config(tmp_path)
     table = tmp_path / "feeder_ieee37.csv"
     rows = [line.split(",") for line in table.read_text().splitlines()]
     table.write_text("\n".join(",".join(r) for r in edit(rows)) + "\n")
@@ -422,7 +413,7 @@ def test_each_rule_of_the_bus_table_names_the_row_and_the_column(tmp_path: Path,
 
 def test_a_bus_table_of_the_root_alone_is_read_and_then_hosts_no_bess(tmp_path: Path) -> None:
     """One row (the root) is a table; the BESS nodes of the system file then do not exist."""
-    path = _copy(tmp_path)
+    path = copy_config(tmp_path)
     table = tmp_path / "feeder_ieee37.csv"
     table.write_text("\n".join(table.read_text().splitlines()[:2]) + "\n")
     with pytest.raises(ConfigError) as raised:
@@ -439,7 +430,7 @@ def test_the_root_has_no_branch_and_a_missing_bus_table_is_named(tmp_path: Path,
 
 
 def _profiles(tmp_path: Path, edit: Callable[[list[str]], list[str]]) -> ConfigError:
-    path = _copy(tmp_path)
+    path = copy_config(tmp_path)
     prof = tmp_path / "profiles_1min.csv"
     prof.write_text("\n".join(edit(prof.read_text().splitlines())) + "\n")
     with pytest.raises(ConfigError) as err:
@@ -467,7 +458,7 @@ def test_each_rule_of_the_profile_file_names_the_column(tmp_path: Path) -> None:
 
 
 def test_a_zero_profile_value_is_accepted(tmp_path: Path) -> None:
-    path = _copy(tmp_path)
+    path = copy_config(tmp_path)
     prof = tmp_path / "profiles_1min.csv"
     lines = prof.read_text().splitlines()
     prof.write_text("\n".join([*lines[:5], "4,0.0,0.0", *lines[6:]]) + "\n")

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from kernelfixtures import agents_and_kernel, begin_period
 
 from bess_dist_ctrl.control import batched
 from bess_dist_ctrl.control.batched import BatchedRunner, BatchedZones
@@ -31,8 +32,7 @@ from bess_dist_ctrl.control.inprocess import (
     run_static,
     step_rule,
 )
-from bess_dist_ctrl.control.problem import period_problem
-from bess_dist_ctrl.control.rounds import PLAUSIBLE_VOLTAGE_PU, DualBounds, zone_period_data
+from bess_dist_ctrl.control.rounds import PLAUSIBLE_VOLTAGE_PU, DualBounds
 from bess_msgs_py import topics
 from bess_msgs_py.auth import Authenticator
 from bess_msgs_py.errors import ConfigError, MessageRejected, ProtocolError
@@ -424,28 +424,6 @@ def test_check_fresh_rejects_only_older_keys() -> None:
 BATCH_TOL = 1e-12
 
 
-def _agents_and_batch(cfg: SystemConfig, feeder: Feeder, mode: str = "distributed",
-                      bounds: DualBounds | None = None, **kwargs: object) -> tuple[list[ZoneAgent], BatchedZones]:
-    """One ZoneAgent per zone and the batched kernel over the same zones, the same dual box (the config's)."""
-    models = build_zone_models(cfg, feeder)
-    rule = step_rule(cfg, mode)
-    bounds = bounds or DualBounds.from_config(cfg, feeder)
-    agents = []
-    for mo in models:
-        agent = ZoneAgent(mo, rule)
-        agent.set_dual_box(bounds.theta, bounds.nu, bounds.rho, bounds.kappa)
-        agents.append(agent)
-    return agents, BatchedZones(models, rule, [ZoneLimits.from_config(mo, cfg) for mo in models], bounds, **kwargs)
-
-
-def _begin(cfg: SystemConfig, agents: list[ZoneAgent], batch: BatchedZones, p_base: np.ndarray,
-           q_base: np.ndarray, energy: np.ndarray) -> None:
-    problem = period_problem(cfg, p_base, q_base, energy)
-    for agent in agents:
-        agent.begin_period(zone_period_data(agent.model, problem))
-    batch.begin_period(p_base, q_base, energy)
-
-
 def _gap(a: np.ndarray, b: np.ndarray) -> float:
     """Largest difference, values equal (the same infinity, NaN against NaN) counting 0 and any other NaN inf."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
@@ -512,10 +490,10 @@ def test_a_run_without_restart_beyond_the_nesterov_tables_equals_the_agents(cfg:
     and keeps the agents' iterates (each agent's ``t`` set to the same point of the recurrence)."""
     monkeypatch.setattr(batched, "_NESTEROV_T", batched._NESTEROV_T)
     monkeypatch.setattr(batched, "_NESTEROV_COEF", batched._NESTEROV_COEF)
-    agents, batch = _agents_and_batch(cfg, feeder)
+    agents, batch = agents_and_kernel(cfg, feeder)
     plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
     plant.set_operating_point(*static_injections(cfg))
-    _begin(cfg, agents, batch, plant.p_base, plant.q_base, plant.energy_puh)
+    begin_period(cfg, agents, batch, plant.p_base, plant.q_base, plant.energy_puh)
     assert _steps(agents, batch, plant, 20) < BATCH_TOL
     s = len(batched._NESTEROV_COEF) - 1
     batch._since[:] = s
@@ -528,13 +506,13 @@ def test_a_run_without_restart_beyond_the_nesterov_tables_equals_the_agents(cfg:
 
 def _non_finite_at_27(cfg: SystemConfig, feeder: Feeder) -> tuple[list[ZoneAgent], BatchedZones, Plant]:
     """Agents and kernel begun on the static case with an infinite P and Q base injection at BESS 27."""
-    agents, batch = _agents_and_batch(cfg, feeder)
+    agents, batch = agents_and_kernel(cfg, feeder)
     plant = Plant(cfg, feeder, "lindistflow", 0.5)
     p, q = static_injections(cfg)
     plant.set_operating_point(p, q)
     p_bad, q_bad = p.copy(), q.copy()
     p_bad[reduced_index(27)], q_bad[reduced_index(27)] = np.inf, -np.inf
-    _begin(cfg, agents, batch, p_bad, q_bad, plant.energy_puh)
+    begin_period(cfg, agents, batch, p_bad, q_bad, plant.energy_puh)
     return agents, batch, plant
 
 
@@ -567,13 +545,13 @@ def test_one_zones_nan_residual_does_not_hide_another_zones_back_off(cfg: System
     """A NaN base Q at BESS 27 (its residual NaN from the first update) and a base P of 50 p.u. at BESS 9 (its zone
     far outside the problem, residual far above ``divergence_residual_pu``): zone 9 halves its steps, in both codes.
     Found by the batched campaign: the kernel tested only the largest residual, NaN, so no zone backed off."""
-    agents, batch = _agents_and_batch(cfg, feeder)
+    agents, batch = agents_and_kernel(cfg, feeder)
     plant = Plant(cfg, feeder, "lindistflow", 0.5)
     p, q = static_injections(cfg)
     plant.set_operating_point(p, q)
     p_bad, q_bad = p.copy(), q.copy()
     p_bad[reduced_index(9)], q_bad[reduced_index(27)] = 50.0, np.nan
-    _begin(cfg, agents, batch, p_bad, q_bad, plant.energy_puh)
+    begin_period(cfg, agents, batch, p_bad, q_bad, plant.energy_puh)
     with np.errstate(invalid="ignore"):
         _steps(agents, batch, plant, 1)
     expected = [1 if a.model.zone_id == BESS_NODES.index(9) else 0 for a in agents]
@@ -585,13 +563,13 @@ def test_a_nan_minimiser_never_meets_the_stop_rule(cfg: SystemConfig, feeder: Fe
     """A NaN base Q at BESS 27 (a one-node zone) makes its Q minimiser NaN; its figures must read "not yet" (a NaN
     never meets the stop rule: BatchedRunner, ZoneRound) in both kernels. (Found by this campaign as a strict xfail:
     ZoneAgent took its residual with Python's max, which drops a NaN not in first place; fixed in 75d51dd.)"""
-    agents, batch = _agents_and_batch(cfg, feeder)
+    agents, batch = agents_and_kernel(cfg, feeder)
     plant = Plant(cfg, feeder, "lindistflow", 0.5)
     p, q = static_injections(cfg)
     plant.set_operating_point(p, q)
     q_bad = q.copy()
     q_bad[reduced_index(27)] = np.nan
-    _begin(cfg, agents, batch, p, q_bad, plant.energy_puh)
+    begin_period(cfg, agents, batch, p, q_bad, plant.energy_puh)
     z = BESS_NODES.index(27)
     agent = agents[z]
     it = agent.compute_setpoint(agent.remote_from_packets(neighbour_packets(agents)))
@@ -609,12 +587,12 @@ def test_a_nan_minimiser_never_meets_the_stop_rule(cfg: SystemConfig, feeder: Fe
 def test_back_offs_are_counted_per_period(cfg: SystemConfig, feeder: Feeder) -> None:
     """A zone knocked out in two periods has backed off twice (``ZoneAgent.backoffs``: periods with halved steps),
     once per period however long it stays out; the other zones not at all."""
-    agents, batch = _agents_and_batch(cfg, feeder)
+    agents, batch = agents_and_kernel(cfg, feeder)
     plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
     plant.set_operating_point(*static_injections(cfg))
     zone, node = 3, 2
     for _ in range(2):
-        _begin(cfg, agents, batch, plant.p_base, plant.q_base, plant.energy_puh)
+        begin_period(cfg, agents, batch, plant.p_base, plant.q_base, plant.energy_puh)
         assert _steps(agents, batch, plant, 10) < BATCH_TOL
         agents[zone].y.data[2 * len(agents[zone].model.nodes) + node] += 0.5  # nu upper of a free node
         batch.y[2 * batch.n + batch.offsets[zone] + node] += 0.5
@@ -635,7 +613,7 @@ def test_one_zone_for_the_whole_feeder_equals_its_agent(cfg: SystemConfig, feede
     batch = BatchedZones([model], rule, [ZoneLimits.from_config(model, one_bess)])
     plant = Plant(one_bess, feeder, "lindistflow", 0.5)
     plant.set_operating_point(*static_injections(cfg))
-    _begin(one_bess, [agent], batch, plant.p_base, plant.q_base, plant.energy_puh)
+    begin_period(one_bess, [agent], batch, plant.p_base, plant.q_base, plant.energy_puh)
     assert _steps([agent], batch, plant, 25) < BATCH_TOL and np.abs(batch.y).max() > 0.0
     agent.reset()
     batch.reset()
@@ -657,10 +635,10 @@ def test_operators_are_dense_below_the_threshold_and_sparse_from_it(cfg: SystemC
 
 def test_views_are_copies_and_the_dense_and_sparse_kernels_agree(cfg: SystemConfig, feeder: Feeder) -> None:
     """``minimiser()`` is a copy; the paper's step rule on sparse operators equals the agents too."""
-    agents, batch = _agents_and_batch(cfg, feeder, "paper_exact", dense_below=0)
+    agents, batch = agents_and_kernel(cfg, feeder, "paper_exact", dense_below=0)
     plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
     plant.set_operating_point(*static_injections(cfg))
-    _begin(cfg, agents, batch, plant.p_base, plant.q_base, plant.energy_puh)
+    begin_period(cfg, agents, batch, plant.p_base, plant.q_base, plant.energy_puh)
     assert _steps(agents, batch, plant, 30) < BATCH_TOL
     pq = batch.minimiser()
     pq[:] = 7.0
@@ -789,10 +767,10 @@ def test_binding_energy_limits_undervoltage_and_dual_box_equal_the_agents(cfg: S
     each case checks that the multipliers it is about moved."""
     p, q, soc = _operating_point(cfg, "full" if case == "tight box" else case)
     box = DualBounds(0.05, 0.002, 0.002, 0.1) if case == "tight box" else None
-    agents, batch = _agents_and_batch(cfg, feeder, bounds=box)
+    agents, batch = agents_and_kernel(cfg, feeder, bounds=box)
     plant = Plant(cfg, feeder, "lindistflow", soc)
     plant.set_operating_point(p, q)
-    _begin(cfg, agents, batch, plant.p_base, plant.q_base, plant.energy_puh)
+    begin_period(cfg, agents, batch, plant.p_base, plant.q_base, plant.energy_puh)
     assert _steps(agents, batch, plant, 60) < BATCH_TOL
     n, z, y = batch.n, batch.z, batch.y
     kappa = y[4 * n + 2 * z:]
