@@ -146,6 +146,10 @@ class Probe:
                 os.environ[k] = v
 
 
+GET_STATE_ANSWER_S = 2.0  # a get_state answer not in by then is taken as lost (the service logs "failed to send
+# response (timeout)" on a loaded host) and asked again; get_state changes nothing, so asking twice is safe
+
+
 def wait_active(probe: Probe, name: str, timeout_s: float = 60.0) -> bool:
     """Poll ``<name>/get_state`` until the managed node is active."""
     import time
@@ -158,9 +162,12 @@ def wait_active(probe: Probe, name: str, timeout_s: float = 60.0) -> bool:
     while time.monotonic() < end:
         if client.service_is_ready():
             fut = client.call_async(GetState.Request())
-            while not fut.done() and time.monotonic() < end:
+            answer_by = min(end, time.monotonic() + GET_STATE_ANSWER_S)
+            while not fut.done() and time.monotonic() < answer_by:
                 probe.spin()
-            if fut.done() and fut.result().current_state.id == State.PRIMARY_STATE_ACTIVE:
+            if not fut.done():
+                client.remove_pending_request(fut)
+            elif fut.result().current_state.id == State.PRIMARY_STATE_ACTIVE:
                 probe.node.destroy_client(client)
                 return True
         probe.spin(0.02)
