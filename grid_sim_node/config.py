@@ -116,6 +116,7 @@ class ControlSettings:
     step_scale: float
     voltage_step_scale: float
     momentum_across_periods: bool
+    local_step: bool
     paper_step_theta: float
     paper_step_eta: float
     paper_step_mu: float
@@ -463,6 +464,7 @@ def load_system(file: Path | str = DEFAULT_SYSTEM_FILE) -> SystemConfig:
         step_scale=_number(tree, c + "step_scale", file, positive=True),
         voltage_step_scale=_number(tree, c + "voltage_step_scale", file, positive=True),
         momentum_across_periods=_flag(tree, c + "momentum_across_periods", file),
+        local_step=_flag(tree, c + "local_step", file),
         paper_step_theta=_number(tree, c + "paper_step_theta", file, positive=True),
         paper_step_eta=_number(tree, c + "paper_step_eta", file, positive=True),
         paper_step_mu=_number(tree, c + "paper_step_mu", file, positive=True),

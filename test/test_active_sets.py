@@ -202,11 +202,9 @@ def test_centralised_optimum_is_a_kkt_point_of_the_nodal_formulation_with_the_ex
 # together and the per-node steps add up (setpoint gap 1e-2 p.u. after 3000 iterations). Found by issue 11; fixed by
 # control.voltage_step_scale (docs/derivation.md), and these two points are what shows it.
 # noon_full_batteries (the paper's static case with every battery at its SoC ceiling, found by the property tests at
-# a neighbouring point) is reached, but slowly: from a cold start the config's stop rule is met only at iteration
-# 437, past the config's cap of 300 (setpoint gap 0.076 p.u. there), and the gap stays below 1e-4 p.u. only from
-# iteration 737 (docs/derivation.md, "Towards 50 iterations"). A convergence-speed defect (issue 12, item 4), strict,
-# so the day it is fixed this test says so. The day's warm start and momentum carried across minutes are not tried.
-SLOW_FROM_COLD = {"noon_full_batteries"}
+# a neighbouring point) was reached too slowly: from a cold start the config's stop rule was met only at iteration
+# 437, past the config's cap of 300, so it was a strict xfail here (issue 12, item 4). With the local step
+# (control.local_step, docs/derivation.md) it meets the rule at iteration 265 and is an ordinary point again.
 
 
 def _tighter(cfg: SystemConfig) -> SystemConfig:
@@ -217,9 +215,7 @@ def _tighter(cfg: SystemConfig) -> SystemConfig:
         max_iterations=round(c.max_iterations * 10)))
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(
-    strict=True, reason="cold start: the stop rule is met only past the iteration cap (issue 12, item 4)"))
-    if n in SLOW_FROM_COLD else n for n in CASES])
+@pytest.mark.parametrize("name", CASES)
 def test_distributed_controller_meets_the_stop_rule_within_the_cap_and_holds_the_band(name, points, feeder):
     """With the config's stop rule: converged within the config's iteration cap, and inside the band (held at a
     binding limit) up to what a setpoint error of the stop rule's primal residual moves a voltage."""

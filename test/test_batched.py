@@ -70,6 +70,10 @@ def test_iterates_equal_the_agents_over_two_periods(cfg: SystemConfig, feeder: F
     plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
     plant.set_operating_point(*static_injections(cfg))
     gaps = _lockstep(cfg, feeder, agents, batched, plant, 150)
+    # the period's close: its speculative setpoints, computed by both (each takes its local step with them)
+    packets = neighbour_packets(agents)
+    for a in agents:
+        a.compute_setpoint(a.remote_from_packets(packets))
     plant.advance(plant.measure(*batched.compute_setpoints()).applied)  # a second period: warm start
     plant.set_operating_point(*case_injections(cfg, DAY, 800))
     gaps2 = _lockstep(cfg, feeder, agents, batched, plant, 60)

@@ -49,7 +49,9 @@ def test_lagrangian_minimiser_of_the_agents_zeroes_the_gradient_of_the_lagrangia
     problem = period_problem(cfg, *static_injections(cfg), 0.3 * cfg.bess.energy_capacity_puh)
     models = build_zone_models(cfg, feeder)
     rng = np.random.default_rng(3)
-    agents = [ZoneAgent(mdl, StepRule()) for mdl in models]
+    # the minimiser alone: the local step would first move each zone's own multipliers, while its neighbours'
+    # packets hold the values from before theirs (test_local_step_... below)
+    agents = [ZoneAgent(mdl, StepRule(local_step=False)) for mdl in models]
     for a in agents:
         a.begin_period(zone_period_data(a.model, problem))
         nz = len(a.model.nodes)

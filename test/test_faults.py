@@ -125,20 +125,22 @@ def test_zone_watchdog_reports_a_silent_plant_once_and_follows_a_restarted_one(c
     assert out and isinstance(out[0], Send) and out[0].message.period == 0 and zone.rejected == 0
 
 
-def test_a_plausible_forged_packet_does_not_knock_the_feeder_out_of_convergence(cfg, feeder):
-    """One forged multiplier packet (within the bounds: a twentieth of the dual box) once drove every later
-    period to the iteration cap."""
-    value = 0.05 * DualBounds.from_config(cfg, feeder).nu
+@pytest.mark.parametrize("box_fraction", [0.05, 1.0])
+def test_a_plausible_forged_packet_does_not_knock_the_feeder_out_of_convergence(cfg, feeder, box_fraction):
+    """One forged multiplier packet within the bounds (a twentieth of the dual box, or at its edge) once drove every
+    later period to the iteration cap. The step back-off ended that; since the local step
+    (``control.local_step``) the ascent recovers by itself too, with or without the back-off, and every later
+    period converges."""
+    value = box_fraction * DualBounds.from_config(cfg, feeder).nu
     forged = faults.Schedule(inject=lambda t, k: [(topics.multipliers(21), Multipliers(
         t, k + 40, 0.0, [19], np.full(1, value), np.zeros(1)))] if t == 0 else [])
-    sim = faults.SimulatedFeeder(cfg, forged, seed=1)
-    its = [sim.run_period(t).iterations for t in range(4)]
-    assert its[0] < cfg.control.max_iterations and max(its[1:]) < 60, its
-    assert sum(z.agent.backoffs for z in sim.zones.values()) >= 1
-    # without the step back-off the same packet keeps every period at the cap
     off = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, divergence_residual_pu=float("inf")))
-    sim = faults.SimulatedFeeder(off, forged, seed=1)
-    assert [sim.run_period(t).iterations for t in range(2)] == [off.control.max_iterations] * 2
+    for config, backs_off in ((cfg, True), (off, False)):
+        sim = faults.SimulatedFeeder(config, forged, seed=1)
+        outcomes = [sim.run_period(t) for t in range(4)]
+        assert all(o.converged for o in outcomes[1:]), [o.iterations for o in outcomes]
+        assert max(o.iterations for o in outcomes[1:]) < 120, [o.iterations for o in outcomes]
+        assert (sum(z.agent.backoffs for z in sim.zones.values()) >= 1) == backs_off
 
 
 def test_packets_beyond_the_dual_bounds_are_rejected(cfg):

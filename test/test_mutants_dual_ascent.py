@@ -29,6 +29,7 @@ from bess_dist_ctrl.control.problem import period_problem
 from bess_dist_ctrl.control.rounds import zone_period_data
 from grid_sim_node.config import SystemConfig
 from grid_sim_node.feeder import Feeder
+from grid_sim_node.plant import Plant
 from grid_sim_node.scenario import static_injections
 from grid_sim_node.zones import ZoneModel, build_zone_models, cut_zones
 
@@ -36,6 +37,10 @@ from grid_sim_node.zones import ZoneModel, build_zone_models, cut_zones
 @pytest.fixture(scope="module")
 def models(cfg: SystemConfig, feeder: Feeder) -> list[ZoneModel]:
     return build_zone_models(cfg, feeder)
+
+
+# the update's step alone: no local step in compute_setpoint (tests of the minimiser and of one update)
+MINIMISER_ONLY = StepRule(local_step=False)
 
 
 def _agents(cfg: SystemConfig, models: list[ZoneModel], rule: StepRule, soc: float = 0.5) -> list[ZoneAgent]:
@@ -357,7 +362,7 @@ def test_begin_period_leaves_the_period_data_untouched(cfg: SystemConfig, models
     problem = period_problem(cfg, *static_injections(cfg), 0.2 * cfg.bess.energy_capacity_puh)  # e far from 0
     data = zone_period_data(model, problem)
     base = data.p_base.copy()
-    agent = ZoneAgent(model, StepRule())
+    agent = ZoneAgent(model, MINIMISER_ONLY)
     agent.begin_period(data)
     first = agent.compute_setpoint(np.zeros((2, nr)))
     assert np.array_equal(data.p_base, base)
@@ -408,7 +413,7 @@ def test_the_primal_residual_is_the_largest_violation(cfg: SystemConfig, models:
         cases.append((None, rng.uniform(0.8, 1.2, nz), rng.uniform(lim.energy_min_puh, lim.energy_max_puh)))
     tops = set()
     for setting, v, energy in cases:
-        agent = ZoneAgent(model, StepRule())
+        agent = ZoneAgent(model, MINIMISER_ONLY)  # the multipliers set here are the ones minimised with
         agent.begin_period(lim.period_data(p_base, q_base, energy))
         remote = np.zeros((2, nr))
         if setting is None:
@@ -451,6 +456,15 @@ def test_a_residual_at_the_divergence_threshold_is_not_beyond_it(cfg: SystemConf
     assert below.backoffs == 2  # once in each period, although the residual stays beyond it
 
 
+def _leaf_steps(rule: StepRule, feeder: Feeder, leaf: int, c: float, period_h: float) -> np.ndarray:
+    """The per-node steps of a one-node zone (the module docstring), in the buffer's layout."""
+    path_r, path_x = feeder.path_resistance()[leaf], feeder.path_reactance()[leaf]
+    theta = rule.voltage_scale / (path_r / c + path_x)
+    nu, rho = rule.scale * c * feeder.r[leaf], rule.scale * feeder.x[leaf]  # R^-1_jj = 1/r, X^-1_jj = 1/x
+    kappa = rule.scale * c * feeder.r[leaf] / period_h**2
+    return np.array([theta, theta, nu, nu, rho, rho, kappa, kappa])
+
+
 def _leaf_zone(feeder: Feeder) -> tuple[ZoneModel, int]:
     """The zone model of a leaf node of the feeder that is a zone alone (the rest of the feeder the other)."""
     adj = feeder.neighbours()
@@ -468,7 +482,7 @@ def test_a_zone_of_one_node_has_no_free_multipliers(cfg: SystemConfig, feeder: F
     model, leaf = _leaf_zone(feeder)
     lim = ZoneLimits.from_config(model, cfg)
     data = lim.period_data([0.05], [0.01], 0.5 * (lim.energy_min_puh + lim.energy_max_puh))
-    rule = StepRule()
+    rule = MINIMISER_ONLY  # the update's step alone (the local step: the next test)
     agent = ZoneAgent(model, rule)
     agent.begin_period(data)
     it = agent.compute_setpoint(np.array([[0.002], [0.001]]))
@@ -476,64 +490,77 @@ def test_a_zone_of_one_node_has_no_free_multipliers(cfg: SystemConfig, feeder: F
     dv, residual = agent.update(v)
     assert dv == np.inf and residual == pytest.approx(_residual_by_hand(agent, it, v)[0], rel=1e-14, abs=1e-15)
     c = 1.0 + data.k_weight * data.period_h**2
-    r_leaf, x_leaf = feeder.r[leaf], feeder.x[leaf]  # the leaf's one branch: R^-1_jj = 1/r, X^-1_jj = 1/x
-    path_r, path_x = feeder.path_resistance()[leaf], feeder.path_reactance()[leaf]
-    theta = rule.voltage_scale / (path_r / c + path_x)
-    nu, rho = rule.scale * c * r_leaf, rule.scale * x_leaf
-    kappa = rule.scale * c * r_leaf / data.period_h**2
-    steps = np.array([theta, theta, nu, nu, rho, rho, kappa, kappa])
+    steps = _leaf_steps(rule, feeder, leaf, c, data.period_h)
     grad = _gradient_by_hand(agent, it, v)
     np.testing.assert_allclose(agent.y.data, np.maximum(steps * grad, 0.0), rtol=1e-12, atol=0.0)
 
 
-def test_the_extrapolated_step_stays_in_the_dual_box(cfg: SystemConfig, models: list[ZoneModel]) -> None:
-    """Accelerated rule: a voltage held far above the band drives theta_upper to its bound; the Nesterov
-    extrapolation past the bound is projected back, and the iterate never leaves the box."""
-    model = models[1]
-    nz, nr = len(model.nodes), len(model.remote_nodes)
-    data = zone_period_data(model, period_problem(cfg, *static_injections(cfg), 0.5 * cfg.bess.energy_capacity_puh))
-    rule = StepRule()
-    agent = ZoneAgent(model, rule)
-    c = 1.0 + data.k_weight * data.period_h**2
-    excess = 0.05
-    first_step = rule.voltage_scale / (model.path_r / c + model.path_x) * excess  # the first theta step (Jacobi)
-    theta_max = 2.5 * float(first_step.max())  # reached in a few accelerated steps, not in the first
-    agent.set_dual_box(theta_max, 10.0, 10.0, 10.0)
-    agent.begin_period(data)
-    v = np.full(nz, data.v_upper + excess)
-    reached = False
-    for _ in range(40):
-        agent.compute_setpoint(np.zeros((2, nr)))
-        agent.update(v)
-        assert np.all(agent.y.theta_upper <= theta_max) and np.all(agent.y.data <= 10.0)
-        reached |= bool(np.any(agent.y.theta_upper == theta_max))
-    assert reached
-
-
-def test_no_restart_while_the_multipliers_rest(cfg: SystemConfig, feeder: Feeder) -> None:
-    """The adaptive restart is for a step *against* the momentum (inner product < 0). In a zone without free
-    multipliers and every constraint slack, the iterate rests at 0 (inner product 0) and t keeps growing,
-    t_k+1 = (1 + sqrt(1 + 4 t_k^2)) / 2; the first step out of rest is then extrapolated by (t_N - 1) / t_N+1."""
-    model, _ = _leaf_zone(feeder)
+def test_the_local_step_moves_the_own_bound_multipliers_and_then_minimises(cfg: SystemConfig,
+                                                                           feeder: Feeder) -> None:
+    """``compute_setpoint`` with the local step (the config's rule): first the same per-node step as the update's
+    on the P, Q and energy multipliers, at the minimiser of the multipliers it holds and the neighbours' ``remote``,
+    theta untouched; then the minimiser of the stepped multipliers with the same ``remote``. A one-node zone, from
+    multipliers that put every P, Q and energy residual off zero (a P base far beyond the rating)."""
+    model, leaf = _leaf_zone(feeder)
     lim = ZoneLimits.from_config(model, cfg)
-    data = lim.period_data([0.1 * lim.p_max], [0.1 * lim.q_max], lim.energy_ref_puh)
-    agent = ZoneAgent(model, StepRule())
-    agent.begin_period(data)
-    remote = np.zeros((2, 1))
-    idle = 5
-    inside = np.array([0.5 * (lim.v_lower + lim.v_upper)])
-    for _ in range(idle):
-        agent.compute_setpoint(remote)
-        assert agent.update(inside)[1] == 0.0  # nothing violated: the residual is 0, not the (negative) largest slack
-        assert not agent.y.data.any()
-    t = [1.0]
-    for _ in range(idle + 1):
-        t.append(0.5 * (1.0 + np.sqrt(1.0 + 4.0 * t[-1] ** 2)))
-    it = agent.compute_setpoint(remote)
-    above = np.array([lim.v_upper + 0.01])
-    agent.update(above)
-    y_new = np.zeros_like(agent.y.data)
-    c = 1.0 + lim.k_weight * lim.period_h**2
-    y_new[0] = StepRule().voltage_scale / (model.path_r[0] / c + model.path_x[0]) * 0.01  # theta_upper alone moves
-    assert np.all(_gradient_by_hand(agent, it, above)[1:] < 0.0)
-    np.testing.assert_allclose(agent.y.data, y_new * (1.0 + (t[idle] - 1.0) / t[idle + 1]), rtol=1e-12, atol=0.0)
+    data = lim.period_data([0.9], [-0.4], lim.energy_min_puh + 0.2 * (lim.energy_max_puh - lim.energy_min_puh))
+    remote = np.array([[0.002], [0.001]])
+    plain, local = ZoneAgent(model, MINIMISER_ONLY), ZoneAgent(model, StepRule())
+    assert StepRule().local_step  # the default, as in config/system.yaml
+    for agent in (plain, local):
+        agent.begin_period(data)
+        agent.y.data[:] = [0.02, 0.01, 0.3, 0.1, 0.2, 0.05, 0.4, 0.6]
+    before = plain.compute_setpoint(remote)  # the minimiser of the multipliers held
+    after = local.compute_setpoint(remote)
+    c = 1.0 + data.k_weight * data.period_h**2
+    grad = _gradient_by_hand(plain, before, np.array([0.5 * (data.v_lower + data.v_upper)]))
+    grad[:2] = 0.0  # no voltage step: the voltages are the plant's to measure
+    expected = np.maximum(plain.y.data + _leaf_steps(StepRule(), feeder, leaf, c, data.period_h) * grad, 0.0)
+    assert np.abs(expected - plain.y.data)[2:].min() > 1e-6  # every P, Q, energy multiplier moves
+    np.testing.assert_allclose(local.y.data, expected, rtol=1e-12, atol=1e-15)
+    assert local.y.data[0] == plain.y.data[0] and local.y.data[1] == plain.y.data[1]
+    check = ZoneAgent(model, MINIMISER_ONLY)
+    check.begin_period(data)
+    check.y.data[:] = local.y.data
+    again = check.compute_setpoint(remote)
+    np.testing.assert_array_equal(after.p_pu, again.p_pu)
+    np.testing.assert_array_equal(after.q_pu, again.q_pu)
+    assert (after.p_setpoint_pu, after.q_setpoint_pu) == (again.p_setpoint_pu, again.q_setpoint_pu)
+
+
+def test_the_local_step_is_zero_at_the_fixed_point_and_off_in_paper_exact(cfg: SystemConfig, feeder: Feeder,
+                                                                         models: list[ZoneModel]) -> None:
+    """The static case run to its fixed point (every agent in lock step with the plant, 1000 iterations): one more
+    round of local steps moves no multiplier by more than 1e-9, so the fixed point is the one without it.
+    In the first round the local steps moved a multiplier by more than 1e-3 (the check can fail).
+    ``paper_exact`` takes no local step at all."""
+    problem = period_problem(cfg, *static_injections(cfg), cfg.static.soc_initial * cfg.bess.energy_capacity_puh)
+    plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
+    plant.set_operating_point(*static_injections(cfg))
+    agents = _agents(cfg, models, StepRule(), soc=cfg.static.soc_initial)
+    for agent in agents:
+        agent.begin_period(zone_period_data(agent.model, problem))
+
+    def round_of_local_steps() -> float:
+        packets = neighbour_packets(agents)
+        before = [a.y.stacked() for a in agents]
+        its = [a.compute_setpoint(a.remote_from_packets(packets)) for a in agents]
+        moved = max(float(np.abs(a.y.data - y0).max()) for a, y0 in zip(agents, before, strict=True))
+        v = plant.measure(np.array([it.p_setpoint_pu for it in its]), np.array([it.q_setpoint_pu for it in its]))
+        for a in agents:
+            a.update(v.voltage_pu[a.model.nodes + 1])
+        return moved
+
+    first = round_of_local_steps()
+    for _ in range(1000):
+        last = round_of_local_steps()
+    assert first > 1e-3 and last < 1e-9, (first, last)
+    paper = _agents(cfg, models, StepRule(mode=PAPER_EXACT))
+    for agent in paper:
+        agent.begin_period(zone_period_data(agent.model, problem))
+        agent.y.data[:] = np.linspace(0.0, 0.1, agent.y.data.size)
+    packets = neighbour_packets(paper)
+    for agent in paper:
+        y0 = agent.y.stacked()
+        agent.compute_setpoint(agent.remote_from_packets(packets))
+        np.testing.assert_array_equal(agent.y.data, y0)

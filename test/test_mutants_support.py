@@ -520,7 +520,10 @@ def test_a_non_finite_command_is_replaced_as_the_agents_do(cfg: SystemConfig, fe
     """Infinite P and Q base injections at a BESS node: its commands are not finite, the setpoint is P = 0 (inside
     the P range at half charge) and Q = 0 (``ZoneAgent.limit``), the figures "not yet", the rest as the agents."""
     agents, batch, plant = _non_finite_at_27(cfg, feeder)
+    packets = neighbour_packets(agents)
     with np.errstate(invalid="ignore"):
+        for a in agents:  # the same round in both codes (each takes its local step with it)
+            a.compute_setpoint(a.remote_from_packets(packets))
         p_b, q_b = batch.compute_setpoints()
     z = BESS_NODES.index(27)
     assert p_b[z] == 0.0 and q_b[z] == 0.0 and np.isfinite(p_b).all() and np.isfinite(q_b).all()

@@ -55,7 +55,7 @@ def test_any_delivery_order_gives_exactly_the_in_process_result(cfg):
     ref = run_static(cfg, "distributed", record=False)
     for seed in (1, 2, 3):
         closed, others = _drive(_runner(cfg), random.Random(seed))
-        assert closed.iterations == ref.iterations == 117
+        assert closed.iterations == ref.iterations and ref.converged
         np.testing.assert_array_equal(_setpoints(closed), np.r_[ref.p_pu, ref.q_pu])
         assert not [a for a in others if isinstance(a, Rejected)]
         assert any(isinstance(a, CaseComplete) for a in others) and any(isinstance(a, ClockTick) for a in others)

@@ -164,6 +164,22 @@ class BatchedZones:
         # each multiplier's zone (for the per-zone momentum coefficient), and the per-zone sum of a product
         self._zone_of_y = np.r_[np.tile(self.zone_of, 4), np.tile(np.arange(z_count), 4)]
         self._zone_sum = _rect(self._zone_of_y, np.arange(size_y), np.ones(size_y), (z_count, size_y), dense)
+        # the local step (ZoneAgent.compute_setpoint): each zone's minimiser split into its own multipliers' part
+        # and its neighbours' (held at what they sent while the zone steps its own)
+        self._local = rule.local_step and rule.mode == ACCELERATED
+        self._affine = False  # the last minimiser was finite and no zone had backed off (compute_setpoints)
+        if self._local:
+            coo = m_all.tocoo()
+            own = np.tile(self.zone_of, 2)[coo.row] == self._zone_of_y[coo.col]
+            self._tail = 2 * n  # the local step moves the entries after theta's only: the own columns of those
+            own &= coo.col >= self._tail
+            self._m_own_sparse = sp.csr_matrix((coo.data[own], (coo.row[own], coo.col[own] - self._tail)),
+                                               shape=(m_all.shape[0], size_y - self._tail))
+            self._m_own = self._m_own_sparse.toarray() if dense else self._m_own_sparse
+            # a dense product would carry one zone's NaN (a non-finite input handed over in process) into every
+            # zone, where the agents keep it in its own: with a non-finite value about, the step goes sparse
+            self._block_local = None if self._block is None else sp.csr_matrix(self._block)
+            self._build_local_step(size_y, dense)
         self.y = np.zeros(size_y)
         self._grad = np.zeros(size_y)
         self._step = np.zeros(size_y)
@@ -218,6 +234,34 @@ class BatchedZones:
             self._block_rows = np.r_[2 * n + self.free, 3 * n + self.free]
             self._block_zone = np.r_[self.zone_of[self.free], self.zone_of[self.free]]
 
+    def _build_local_step(self, size_y: int, dense: bool) -> None:
+        """The local step as one affine map of the minimiser, for the usual case (finite, no zone backed off):
+        the P, Q and energy residuals are ``A pq + b`` (``_bound_gradient``), the step of a residual ``S g``
+        (``_step_of``), so the unprojected stepped multipliers are ``y + T pq + c`` with ``T = S A`` and
+        ``c = S b`` (``b`` holds the period's energies: :meth:`begin_period` sets ``c``)."""
+        n, z, h, t0 = self.n, self.z, self.period_h, self._tail
+        size = size_y - t0
+        ar = np.arange(z)
+        # rows (in the tail): nu, rho upper at every node (2n); nu, rho lower (2z); kappa upper, lower (2z)
+        rows = np.r_[np.arange(2 * n), 2 * n + ar, 2 * n + z + ar, 2 * n + 2 * z + ar, 2 * n + 3 * z + ar]
+        cols = np.r_[np.arange(2 * n), self.bess, n + self.bess, self.bess, self.bess]
+        vals = np.r_[np.ones(2 * n), -np.ones(2 * z), np.full(z, -h), np.full(z, h)]
+        residual_of_pq = sp.csr_matrix((vals, (rows, cols)), shape=(size, 2 * n))
+        diag = self.diag_steps[t0:].copy()
+        step_rows, step_cols, step_vals = [], [], []
+        if self._block is not None:
+            diag[self._block_rows - t0] = 0.0
+            block = sp.coo_matrix(self._block)
+            step_rows, step_cols, step_vals = (self._block_rows[block.row] - t0, self._block_rows[block.col] - t0,
+                                               block.data)
+        step_of_residual = (sp.diags(diag) + sp.csr_matrix((step_vals, (step_rows, step_cols)),
+                                                             shape=(size, size))).tocsr()
+        self._step_of_residual = step_of_residual
+        self._tail_of_pq = step_of_residual @ residual_of_pq
+        if dense:
+            self._tail_of_pq = self._tail_of_pq.toarray()
+        self._tail_const = np.zeros(size)
+
     def reset(self) -> None:
         """Cold start: all multipliers to zero, no momentum."""
         self.y = np.zeros_like(self.y)
@@ -248,6 +292,10 @@ class BatchedZones:
         self.p_lower, self.p_upper = power_bounds(self.p_max, self.energy, self.energy_min, self.energy_max, h)
         self._sp_lower = np.vstack([self.p_lower, -self.q_max])  # ZoneAgent.limit: the P range, |Q| <= Q_max
         self._sp_upper = np.vstack([self.p_upper, self.q_max])
+        if self._local:  # c = S b of the local step's affine map (_build_local_step): b with this period's energies
+            b = np.r_[-self._pq_hi.ravel(), -self.p_max, -self.q_max, self.energy - self.energy_max,
+                      self.energy_min - self.energy]
+            self._tail_const = self._step_of_residual @ b
 
     def effective(self) -> np.ndarray:
         """(3, N): ``theta``, ``nu - dT kappa`` and ``rho`` at every flat node (the last two: what the neighbour
@@ -262,6 +310,26 @@ class BatchedZones:
     def compute_setpoints(self) -> tuple[np.ndarray, np.ndarray]:
         """Every zone's Lagrangian minimiser (kept for the update) and its BESS setpoint within the limits."""
         pq = np.subtract(self._neg_base, (self._minimiser @ self.y).reshape(2, self.n), out=self._pq)
+        if self._local:
+            # every zone's own multipliers stepped; the neighbours' part stays as they sent it, so the minimiser
+            # moves by the zone's own columns only
+            # (only the entries after theta's: the voltages are the plant's to measure)
+            n, y, t0 = self.n, self.y, self._tail
+            # every multiplier has a column in the minimiser, so a non-finite one shows in ``pq`` too
+            finite = math.isfinite(_SUM(pq, axis=None))
+            held = y[t0:]
+            self._affine = finite and not self._backed_off
+            if self._affine:  # the usual case: the step as one affine map of the minimiser
+                stepped = np.add(held, self._tail_of_pq @ pq.ravel())
+                stepped += self._tail_const
+            else:
+                self._bound_gradient(pq, pq[:, self.bess], self._grad)
+                stepped = np.add(held, self._step_of(self._grad, self._block if finite else self._block_local, t0))
+            np.maximum(stepped, self.lower_bound[t0:], out=stepped)
+            np.minimum(stepped, self.upper_bound[t0:], out=stepped)
+            own = self._m_own if finite else self._m_own_sparse
+            pq -= (own @ np.subtract(stepped, held, out=held)).reshape(2, n)  # held: now the step taken
+            y[t0:] = stepped
         pq_b = pq[:, self.bess]
         self._pq_b = pq_b
         if not math.isfinite(_SUM(pq_b, axis=None)):  # ZoneAgent.limit: a non-finite command becomes 0
@@ -280,21 +348,17 @@ class BatchedZones:
         g = self._grad
         np.subtract(v, self.v_upper, out=g[:n])
         np.subtract(self.v_lower, v, out=g[n:2 * n])
-        np.subtract(pq, self._pq_hi, out=g[2 * n:4 * n].reshape(2, n))
-        np.subtract(self._neg_pq_max, pq_b, out=g[4 * n:4 * n + 2 * z].reshape(2, z))
-        energy_next = self.energy - h * pq_b[0]
-        np.subtract(energy_next, self.energy_max, out=g[4 * n + 2 * z:4 * n + 3 * z])
-        np.subtract(self.energy_min, energy_next, out=g[4 * n + 3 * z:])
-        step = np.multiply(self.diag_steps, g, out=self._step)
-        factor = self._step_factor
-        if self._backed_off:
-            step *= factor[self._zone_of_y]
-        if self._block is not None:
-            block = self._block @ g[self._block_rows]
-            if self._backed_off:
-                block = factor[self._block_zone] * block
-            step[self._block_rows] = block
         y = self.y
+        if self._local and self._affine:  # the P, Q and energy part of the step: the local step's affine map
+            step = self._step
+            np.multiply(self.diag_steps[:2 * n], g[:2 * n], out=step[:2 * n])
+            np.add(self._tail_of_pq @ pq.ravel(), self._tail_const, out=step[2 * n:])
+            energy_next = self.energy - h * pq_b[0]  # the energy residuals, for the primal residual below
+            np.subtract(energy_next, self.energy_max, out=g[4 * n + 2 * z:4 * n + 3 * z])
+            np.subtract(self.energy_min, energy_next, out=g[4 * n + 3 * z:])
+        else:
+            self._bound_gradient(pq, pq_b, g)
+            step = self._step_of(g)
         y_new = np.add(y, step)
         np.maximum(y_new, self.lower_bound, out=y_new)
         np.minimum(y_new, self.upper_bound, out=y_new)
@@ -337,6 +401,32 @@ class BatchedZones:
         if self._watch and (residual > self.rule.divergence_residual_pu).any():
             self._back_off(residual)
         return dv, residual
+
+    def _bound_gradient(self, pq: np.ndarray, pq_b: np.ndarray, g: np.ndarray) -> None:
+        """``ZoneAgent._bound_gradient`` of every zone: the P, Q and energy residuals at the minimiser into ``g``
+        (every entry after the voltage blocks)."""
+        n, z, h = self.n, self.z, self.period_h
+        np.subtract(pq, self._pq_hi, out=g[2 * n:4 * n].reshape(2, n))
+        np.subtract(self._neg_pq_max, pq_b, out=g[4 * n:4 * n + 2 * z].reshape(2, z))
+        energy_next = self.energy - h * pq_b[0]
+        np.subtract(energy_next, self.energy_max, out=g[4 * n + 2 * z:4 * n + 3 * z])
+        np.subtract(self.energy_min, energy_next, out=g[4 * n + 3 * z:])
+
+    def _step_of(self, g: np.ndarray, block_operator: np.ndarray | sp.csr_matrix | None = None,
+                 start: int = 0) -> np.ndarray:
+        """``ZoneAgent._step`` of every zone: per-node steps, the zone blocks (``block_operator``, by default the
+        kernel's own), halved where a zone backed off; of the entries from ``start`` on (the blocks lie after
+        theta's entries)."""
+        step = np.multiply(self.diag_steps[start:], g[start:], out=self._step[start:])
+        factor = self._step_factor
+        if self._backed_off:
+            step *= factor[self._zone_of_y[start:]]
+        if self._block is not None:
+            block = (self._block if block_operator is None else block_operator) @ g[self._block_rows]
+            if self._backed_off:
+                block = factor[self._block_zone] * block
+            step[self._block_rows - start] = block
+        return step
 
     def _back_off(self, residual: np.ndarray) -> None:
         """``ZoneAgent.update``: a zone knocked far outside the problem halves its steps and drops its momentum
@@ -477,6 +567,9 @@ class BatchedRunner:
             # the plant's stop rule: every zone's figures met (StopRule.met); a NaN never meets it
             converged = bool(_MAX(dv) < stop.voltage_change_pu and _MAX(residual) < stop.primal_residual_pu)
             if converged or k >= stop.max_iterations:
+                # the round that carried these figures to the plant: its setpoints are speculative, not applied,
+                # but every zone computed them and took its local step (ZoneRound; the next period starts there)
+                zones.compute_setpoints()
                 break
         if measurement is None or fast:
             measurement = plant.measure(p_sp, q_sp)

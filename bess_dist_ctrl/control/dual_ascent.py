@@ -46,6 +46,8 @@ class StepRule:
     scale: float = 0.45
     voltage_scale: float = 0.09  # the voltage multipliers' fraction of their Jacobi step (config/system.yaml)
     momentum_across_periods: bool = True
+    local_step: bool = True  # accelerated mode: one more step on the zone's own P, Q and energy multipliers once
+    # the neighbours' packets of a round are in, before the minimiser (``compute_setpoint``; config/system.yaml)
     paper_theta: float = 0.01
     paper_eta: float = 0.01
     paper_mu: float = 0.01
@@ -280,21 +282,69 @@ class ZoneAgent:
         """Minimise the Lagrangian over the zone's injections given the neighbours' multipliers.
 
         ``remote`` is (2, nr): ``nu - dT kappa`` and ``rho`` at ``model.remote_nodes``.
+
+        With ``rule.local_step`` (accelerated mode) the agent first takes one step on its own multipliers
+        whose residuals it computes itself, the P, Q and energy ones (not the voltages: they need the plant),
+        with the neighbours' multipliers held at ``remote``, and minimises with the stepped values: the
+        packets of the round are used twice, with no extra exchange. The neighbours minimise with what
+        this zone sent; the next packet carries the stepped values on. At a fixed point the step is zero, so
+        the fixed point is unchanged (docs/derivation.md, "Towards 50 iterations").
         """
         data = self.period
         assert data is not None, "begin_period() first"
+        self._stack_nu[len(self.model.nodes):] = remote[0]
+        self._stack_rho[len(self.model.nodes):] = remote[1]
+        p, q = self._minimiser()
+        if self.rule.local_step and self.rule.mode == ACCELERATED:
+            nz = len(self.model.nodes)
+            grad = self._grad
+            grad[:2 * nz] = 0.0  # the voltages are the plant's to measure: no step on theta here
+            self._bound_gradient(p, q, grad)
+            self.y = Multipliers(np.clip(self.y.data + self._step(grad), self._lower_bound, self._upper_bound), nz)
+            p, q = self._minimiser()
+        p_sp, q_sp = self.limit(p[self.model.bess_local], q[self.model.bess_local])
+        self._iterate = ZoneIterate(p, q, p_sp, q_sp)
+        return self._iterate
+
+    def _minimiser(self) -> tuple[np.ndarray, np.ndarray]:
+        """(52')-(54') at every zone node, with the neighbours' values already in the stacks' tails."""
         nz = len(self.model.nodes)
         nu_eff, rho = self._effective()
         theta = self.y.theta_upper - self.y.theta_lower
         self._stack_nu[:nz] = nu_eff
-        self._stack_nu[nz:] = remote[0]
         self._stack_rho[:nz] = rho
-        self._stack_rho[nz:] = remote[1]
         p = -(self._p_const + theta + self.model.lap_r @ self._stack_nu) / self._c
-        q = -data.q_base - theta - self.model.lap_x @ self._stack_rho
-        p_sp, q_sp = self.limit(p[self.model.bess_local], q[self.model.bess_local])
-        self._iterate = ZoneIterate(p, q, p_sp, q_sp)
-        return self._iterate
+        q = -self.period.q_base - theta - self.model.lap_x @ self._stack_rho
+        return p, q
+
+    def _bound_gradient(self, p: np.ndarray, q: np.ndarray, grad: np.ndarray) -> None:
+        """The residuals of the P, Q and energy constraints at the minimiser ``p``, ``q`` into ``grad`` (every
+        entry after the voltage blocks): the part of the dual gradient the agent computes itself."""
+        data = self.period
+        nz = len(self.model.nodes)
+        b = self.model.bess_local
+        energy_next = data.energy_puh - data.period_h * p[b]
+        grad[2 * nz:3 * nz] = p - self._p_hi
+        grad[3 * nz:4 * nz] = 0.0
+        grad[3 * nz + b] = -data.p_max - p[b]
+        grad[4 * nz:5 * nz] = q - self._q_hi
+        grad[5 * nz:6 * nz] = 0.0
+        grad[5 * nz + b] = -data.q_max - q[b]
+        grad[6 * nz] = energy_next - data.energy_max_puh
+        grad[6 * nz + 1] = data.energy_min_puh - energy_next
+
+    def _step(self, grad: np.ndarray) -> np.ndarray:
+        """The step for dual gradient ``grad``: per-node (Jacobi) steps, the zone-block steps of the equality
+        multipliers, halved while backed off (``update``)."""
+        nz = len(self.model.nodes)
+        step = self._diag_steps * grad
+        if self._step_factor != 1.0:
+            step *= self._step_factor
+        if self._block_nu is not None:
+            free = self._free_index
+            step[2 * nz + free] = self._step_factor * (self._block_nu @ grad[2 * nz + free])
+            step[4 * nz + free] = self._step_factor * (self._block_rho @ grad[4 * nz + free])
+        return step
 
     def limit(self, p_cmd: float, q_cmd: float) -> tuple[float, float]:
         """Clip a command into the BESS box: P range and SoC headroom, ``|Q| <= Q_max`` (linearised)."""
@@ -313,27 +363,12 @@ class ZoneAgent:
         nz = len(self.model.nodes)
         b = self.model.bess_local
         v = np.asarray(v_measured_pu, dtype=float)
-        energy_next = data.energy_puh - data.period_h * it.p_pu[b]
         grad = self._grad
         grad[:nz] = v - data.v_upper
         grad[nz:2 * nz] = data.v_lower - v
-        grad[2 * nz:3 * nz] = it.p_pu - self._p_hi
-        grad[3 * nz:4 * nz] = 0.0
-        grad[3 * nz + b] = -data.p_max - it.p_pu[b]
-        grad[4 * nz:5 * nz] = it.q_pu - self._q_hi
-        grad[5 * nz:6 * nz] = 0.0
-        grad[5 * nz + b] = -data.q_max - it.q_pu[b]
-        grad[6 * nz] = energy_next - data.energy_max_puh
-        grad[6 * nz + 1] = data.energy_min_puh - energy_next
-        step = self._diag_steps * grad
-        if self._step_factor != 1.0:
-            step *= self._step_factor
-        if self._block_nu is not None:
-            free = self._free_index
-            step[2 * nz + free] = self._step_factor * (self._block_nu @ grad[2 * nz + free])
-            step[4 * nz + free] = self._step_factor * (self._block_rho @ grad[4 * nz + free])
+        self._bound_gradient(it.p_pu, it.q_pu, grad)
         y = self.y.data
-        y_new = np.clip(y + step, self._lower_bound, self._upper_bound)
+        y_new = np.clip(y + self._step(grad), self._lower_bound, self._upper_bound)
         if self.rule.mode == ACCELERATED:
             if (y_new - y) @ (y_new - self._y_prev) < 0.0:  # adaptive restart (O'Donoghue-Candes)
                 self._t = 1.0

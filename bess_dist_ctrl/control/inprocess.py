@@ -43,7 +43,7 @@ def step_rule(cfg: SystemConfig, mode: str) -> StepRule:
     c = cfg.control
     return StepRule(mode=PAPER_EXACT if mode == PAPER_EXACT_MODE else ACCELERATED, scale=c.step_scale,
                     voltage_scale=c.voltage_step_scale,
-                    momentum_across_periods=c.momentum_across_periods,
+                    momentum_across_periods=c.momentum_across_periods, local_step=c.local_step,
                     paper_theta=c.paper_step_theta, paper_eta=c.paper_step_eta,
                     paper_mu=c.paper_step_mu, paper_kappa=c.paper_step_kappa,
                     divergence_residual_pu=c.divergence_residual_pu)

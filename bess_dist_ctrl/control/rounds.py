@@ -13,8 +13,9 @@ Zone round (the plant decides when a period ends):
 - measurement ``(t, k >= 1)``: dual update with the measured voltages; send multipliers ``(t, k + 1)``;
 - once every neighbour's multipliers ``(t, k)`` are in: the Lagrangian minimiser, clipped into the
   BESS limits; send setpoint ``(t, k)`` carrying the figures of update ``k - 1`` (``+inf`` for ``k = 1``).
-  A setpoint computed after the period's last update is speculative and simply not applied
-  (``compute_setpoint`` only caches the iterate, so the agent's state is the same either way);
+  A setpoint computed after the period's last update is speculative and simply not applied; the
+  agent's local step taken with it (``ZoneAgent.compute_setpoint``) stays, and the next period starts
+  from it (a warm start, like every multiplier kept);
 - a neighbour silent for ``neighbour_timeout_s`` after the measurement: its last packet (or zeros)
   is used and it is not waited for again until it speaks;
 - deactivate: send a hold (setpoint ``(t, 0)`` at P = Q = 0 clipped into the limits) and stop answering;
