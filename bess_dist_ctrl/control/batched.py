@@ -167,7 +167,6 @@ class BatchedZones:
         # the local step (ZoneAgent.compute_setpoint): each zone's minimiser split into its own multipliers' part
         # and its neighbours' (held at what they sent while the zone steps its own)
         self._local = rule.local_step and rule.mode == ACCELERATED
-        self._affine = False  # the last minimiser was finite and no zone had backed off (compute_setpoints)
         if self._local:
             coo = m_all.tocoo()
             own = np.tile(self.zone_of, 2)[coo.row] == self._zone_of_y[coo.col]
@@ -179,7 +178,6 @@ class BatchedZones:
             # a dense product would carry one zone's NaN (a non-finite input handed over in process) into every
             # zone, where the agents keep it in its own: with a non-finite value about, the step goes sparse
             self._block_local = None if self._block is None else sp.csr_matrix(self._block)
-            self._build_local_step(size_y, dense)
         self.y = np.zeros(size_y)
         self._grad = np.zeros(size_y)
         self._step = np.zeros(size_y)
@@ -234,34 +232,6 @@ class BatchedZones:
             self._block_rows = np.r_[2 * n + self.free, 3 * n + self.free]
             self._block_zone = np.r_[self.zone_of[self.free], self.zone_of[self.free]]
 
-    def _build_local_step(self, size_y: int, dense: bool) -> None:
-        """The local step as one affine map of the minimiser, for the usual case (finite, no zone backed off):
-        the P, Q and energy residuals are ``A pq + b`` (``_bound_gradient``), the step of a residual ``S g``
-        (``_step_of``), so the unprojected stepped multipliers are ``y + T pq + c`` with ``T = S A`` and
-        ``c = S b`` (``b`` holds the period's energies: :meth:`begin_period` sets ``c``)."""
-        n, z, h, t0 = self.n, self.z, self.period_h, self._tail
-        size = size_y - t0
-        ar = np.arange(z)
-        # rows (in the tail): nu, rho upper at every node (2n); nu, rho lower (2z); kappa upper, lower (2z)
-        rows = np.r_[np.arange(2 * n), 2 * n + ar, 2 * n + z + ar, 2 * n + 2 * z + ar, 2 * n + 3 * z + ar]
-        cols = np.r_[np.arange(2 * n), self.bess, n + self.bess, self.bess, self.bess]
-        vals = np.r_[np.ones(2 * n), -np.ones(2 * z), np.full(z, -h), np.full(z, h)]
-        residual_of_pq = sp.csr_matrix((vals, (rows, cols)), shape=(size, 2 * n))
-        diag = self.diag_steps[t0:].copy()
-        step_rows, step_cols, step_vals = [], [], []
-        if self._block is not None:
-            diag[self._block_rows - t0] = 0.0
-            block = sp.coo_matrix(self._block)
-            step_rows, step_cols, step_vals = (self._block_rows[block.row] - t0, self._block_rows[block.col] - t0,
-                                               block.data)
-        step_of_residual = (sp.diags(diag) + sp.csr_matrix((step_vals, (step_rows, step_cols)),
-                                                             shape=(size, size))).tocsr()
-        self._step_of_residual = step_of_residual
-        self._tail_of_pq = step_of_residual @ residual_of_pq
-        if dense:
-            self._tail_of_pq = self._tail_of_pq.toarray()
-        self._tail_const = np.zeros(size)
-
     def reset(self) -> None:
         """Cold start: all multipliers to zero, no momentum."""
         self.y = np.zeros_like(self.y)
@@ -292,10 +262,6 @@ class BatchedZones:
         self.p_lower, self.p_upper = power_bounds(self.p_max, self.energy, self.energy_min, self.energy_max, h)
         self._sp_lower = np.vstack([self.p_lower, -self.q_max])  # ZoneAgent.limit: the P range, |Q| <= Q_max
         self._sp_upper = np.vstack([self.p_upper, self.q_max])
-        if self._local:  # c = S b of the local step's affine map (_build_local_step): b with this period's energies
-            b = np.r_[-self._pq_hi.ravel(), -self.p_max, -self.q_max, self.energy - self.energy_max,
-                      self.energy_min - self.energy]
-            self._tail_const = self._step_of_residual @ b
 
     def effective(self) -> np.ndarray:
         """(3, N): ``theta``, ``nu - dT kappa`` and ``rho`` at every flat node (the last two: what the neighbour
@@ -311,20 +277,16 @@ class BatchedZones:
         """Every zone's Lagrangian minimiser (kept for the update) and its BESS setpoint within the limits."""
         pq = np.subtract(self._neg_base, (self._minimiser @ self.y).reshape(2, self.n), out=self._pq)
         if self._local:
-            # every zone's own multipliers stepped; the neighbours' part stays as they sent it, so the minimiser
-            # moves by the zone's own columns only
-            # (only the entries after theta's: the voltages are the plant's to measure)
+            # every zone's own multipliers stepped (the entries after theta's: the voltages are the plant's to
+            # measure); the neighbours' part stays as they sent it, so the minimiser moves by the own columns only.
+            # The same operations as ZoneAgent's, in its order: a reordered form (one affine map of the minimiser)
+            # was about 4 us per iteration faster but moved restart decisions at ties, 8e-6 p.u. apart by the day's end
             n, y, t0 = self.n, self.y, self._tail
             # every multiplier has a column in the minimiser, so a non-finite one shows in ``pq`` too
             finite = math.isfinite(_SUM(pq, axis=None))
             held = y[t0:]
-            self._affine = finite and not self._backed_off
-            if self._affine:  # the usual case: the step as one affine map of the minimiser
-                stepped = np.add(held, self._tail_of_pq @ pq.ravel())
-                stepped += self._tail_const
-            else:
-                self._bound_gradient(pq, pq[:, self.bess], self._grad)
-                stepped = np.add(held, self._step_of(self._grad, self._block if finite else self._block_local, t0))
+            self._bound_gradient(pq, pq[:, self.bess], self._grad)
+            stepped = np.add(held, self._step_of(self._grad, self._block if finite else self._block_local, t0))
             np.maximum(stepped, self.lower_bound[t0:], out=stepped)
             np.minimum(stepped, self.upper_bound[t0:], out=stepped)
             own = self._m_own if finite else self._m_own_sparse
@@ -349,16 +311,8 @@ class BatchedZones:
         np.subtract(v, self.v_upper, out=g[:n])
         np.subtract(self.v_lower, v, out=g[n:2 * n])
         y = self.y
-        if self._local and self._affine:  # the P, Q and energy part of the step: the local step's affine map
-            step = self._step
-            np.multiply(self.diag_steps[:2 * n], g[:2 * n], out=step[:2 * n])
-            np.add(self._tail_of_pq @ pq.ravel(), self._tail_const, out=step[2 * n:])
-            energy_next = self.energy - h * pq_b[0]  # the energy residuals, for the primal residual below
-            np.subtract(energy_next, self.energy_max, out=g[4 * n + 2 * z:4 * n + 3 * z])
-            np.subtract(self.energy_min, energy_next, out=g[4 * n + 3 * z:])
-        else:
-            self._bound_gradient(pq, pq_b, g)
-            step = self._step_of(g)
+        self._bound_gradient(pq, pq_b, g)
+        step = self._step_of(g)
         y_new = np.add(y, step)
         np.maximum(y_new, self.lower_bound, out=y_new)
         np.minimum(y_new, self.upper_bound, out=y_new)
