@@ -143,6 +143,17 @@ def test_static_and_day_runs_equal_the_round_machines(cfg: SystemConfig) -> None
     assert np.abs(a.soc - b.soc).max() < TOL and np.abs(a.voltage_pu - b.voltage_pu).max() < TOL
 
 
+def test_the_whole_day_equals_the_round_machines(cfg: SystemConfig) -> None:
+    """All 1440 periods (about 16 s): the kernels must stay together where a decision sits at a tie. A form of
+    the local step with its operations reordered (one affine map of the minimiser) passed every shorter test here
+    but flipped an adaptive restart at period 627, and the setpoints drifted 8e-6 p.u. apart."""
+    a = run_day(cfg, "distributed")
+    b = run_day(cfg, "distributed", kernel="batched")
+    assert np.array_equal(a.iterations, b.iterations)
+    assert np.abs(a.p_pu - b.p_pu).max() < TOL and np.abs(a.q_pu - b.q_pu).max() < TOL
+    assert np.abs(a.soc - b.soc).max() < TOL
+
+
 @pytest.mark.parametrize("plant_model", ["lindistflow", "distflow"])
 def test_noon_periods_equal_the_round_machines(cfg: SystemConfig, feeder: Feeder, plant_model: str) -> None:
     """Consecutive periods around the PV peak (the band and the SoC limits bind), on both plants."""

@@ -526,6 +526,15 @@ def test_the_local_step_moves_the_own_bound_multipliers_and_then_minimises(cfg: 
     np.testing.assert_array_equal(after.p_pu, again.p_pu)
     np.testing.assert_array_equal(after.q_pu, again.q_pu)
     assert (after.p_setpoint_pu, after.q_setpoint_pu) == (again.p_setpoint_pu, again.q_setpoint_pu)
+    # inside a dual box that the step leaves (kappa upper: 0.4 -> 1.33 against a box of 1): it stops at the box,
+    # every other multiplier as without it
+    boxed = ZoneAgent(model, StepRule())
+    boxed.begin_period(data)
+    boxed.y.data[:] = plain.y.data
+    boxed.set_dual_box(1.0, 1.0, 1.0, 1.0)
+    boxed.compute_setpoint(remote)
+    assert expected[6] > 1.0 and boxed.y.kappa_upper == 1.0 and expected[[0, 1, 2, 3, 4, 5, 7]].max() < 1.0
+    np.testing.assert_allclose(np.delete(boxed.y.data, 6), np.delete(expected, 6), rtol=1e-12, atol=1e-15)
 
 
 def test_the_local_step_is_zero_at_the_fixed_point_and_off_in_paper_exact(cfg: SystemConfig, feeder: Feeder,
@@ -564,3 +573,22 @@ def test_the_local_step_is_zero_at_the_fixed_point_and_off_in_paper_exact(cfg: S
         y0 = agent.y.stacked()
         agent.compute_setpoint(agent.remote_from_packets(packets))
         np.testing.assert_array_equal(agent.y.data, y0)
+
+
+def test_the_momentum_step_stays_inside_the_dual_box(cfg: SystemConfig, feeder: Feeder) -> None:
+    """A one-node zone, full, pushed up against a small energy box (kappa's residual positive every round): after every
+    update, the multipliers that leave with the next packet are inside the box, the extrapolated momentum step
+    clipped as the plain one is (and it does reach the box)."""
+    model, _ = _leaf_zone(feeder)
+    lim = ZoneLimits.from_config(model, cfg)
+    data = lim.period_data([0.9], [-0.4], lim.energy_max_puh)  # full, and the minimiser charges
+    agent = ZoneAgent(model, StepRule())
+    agent.begin_period(data)
+    agent.set_dual_box(1.0, 1.0, 1.0, 0.017)  # kappa upper heads for 0.020 (0.014 after one round)
+    reached = False
+    for _ in range(6):
+        agent.compute_setpoint(np.array([[0.002], [0.001]]))
+        agent.update(np.array([0.5 * (data.v_lower + data.v_upper)]))
+        assert agent.y.data.max() <= 1.0 and agent.y.kappa_upper <= 0.017 and agent.y.kappa_lower <= 0.017
+        reached |= agent.y.kappa_upper == 0.017
+    assert reached
