@@ -54,7 +54,7 @@ control:
   momentum_across_periods: true       # accelerated mode: keep the Nesterov momentum from one minute to the next
   local_step: true                    # accelerated mode: once the neighbours' packets of a round are in, a zone
                                       # steps its own P, Q and energy multipliers once more with them before its
-                                      # minimiser (no extra exchange; the day needs 29 % fewer iterations; two
+                                      # minimiser (no extra exchange; the day needs 31 % fewer iterations; two
                                       # or more such steps diverge: docs/derivation.md)
   paper_step_theta: 1.0               # paper_exact mode: constant scalar steps of eqs. (43)-(50), the largest
   paper_step_eta: 1.0e-4              # that keep plain ascent stable on this feeder (1 / max diag R^-1 ~ 4e-4)
