@@ -575,7 +575,7 @@ def test_the_local_step_is_zero_at_the_fixed_point_and_off_in_paper_exact(cfg: S
         np.testing.assert_array_equal(agent.y.data, y0)
 
 
-def test_the_momentum_step_stays_inside_the_dual_box(cfg: SystemConfig, feeder: Feeder) -> None:
+def test_the_extrapolated_step_stays_inside_the_dual_box(cfg: SystemConfig, feeder: Feeder) -> None:
     """A one-node zone, full, pushed up against a small energy box (kappa's residual positive every round): after every
     update, the multipliers that leave with the next packet are inside the box, the extrapolated momentum step
     clipped as the plain one is (and it does reach the box)."""
