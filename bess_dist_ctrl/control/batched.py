@@ -176,7 +176,9 @@ class BatchedZones:
                                                shape=(m_all.shape[0], size_y - self._tail))
             self._m_own = self._m_own_sparse.toarray() if dense else self._m_own_sparse
             # a dense product would carry one zone's NaN (a non-finite input handed over in process) into every
-            # zone, where the agents keep it in its own: with a non-finite value about, the step goes sparse
+            # zone at once: with a non-finite value about, the step goes sparse. (That keeps a NaN at a one-node
+            # zone where the agents keep it; one at a node without BESS spreads differently in the two codes,
+            # before the local step too: docs/mutation.md, the batched kernel.)
             self._block_local = None if self._block is None else sp.csr_matrix(self._block)
         self.y = np.zeros(size_y)
         self._grad = np.zeros(size_y)
