@@ -290,8 +290,7 @@ class ZoneAgent:
         this zone sent; the next packet carries the stepped values on. At a fixed point the step is zero, so
         the fixed point is unchanged (docs/derivation.md, "Towards 50 iterations").
         """
-        data = self.period
-        assert data is not None, "begin_period() first"
+        assert self.period is not None, "begin_period() first"
         self._stack_nu[len(self.model.nodes):] = remote[0]
         self._stack_rho[len(self.model.nodes):] = remote[1]
         p, q = self._minimiser()
