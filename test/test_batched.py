@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from kernelfixtures import agents_and_kernel, begin_period
 
-from bess_dist_ctrl.control.batched import BatchedRunner, BatchedZones, _LinearResponse
+from bess_dist_ctrl.control.batched import BatchedRunner, BatchedZones, ZoneBlocks, _LinearResponse
 from bess_dist_ctrl.control.dual_ascent import ZoneAgent
 from bess_dist_ctrl.control.inprocess import (
     ModeRunner,
@@ -91,9 +91,11 @@ def test_sparse_operators_equal_the_agents(cfg: SystemConfig, feeder: Feeder) ->
     assert max(gaps.values()) < TOL, gaps
 
 
-def test_divergence_back_off_equals_the_agents(cfg: SystemConfig, feeder: Feeder) -> None:
-    """A multiplier far out of place (a forged packet's effect) halves one zone's steps in both codes alike."""
-    agents, batched = agents_and_kernel(cfg, feeder, "distributed")
+@pytest.mark.parametrize("dense_below", [200, 0])
+def test_divergence_back_off_equals_the_agents(cfg: SystemConfig, feeder: Feeder, dense_below: int) -> None:
+    """A multiplier far out of place (a forged packet's effect) halves one zone's steps in both codes alike, with
+    the dense and with the large feeders' operators (the zone blocks by size: their rows in their own order)."""
+    agents, batched = agents_and_kernel(cfg, feeder, "distributed", dense_below=dense_below)
     plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
     plant.set_operating_point(*static_injections(cfg))
     _lockstep(cfg, feeder, agents, batched, plant, 30)
@@ -104,6 +106,25 @@ def test_divergence_back_off_equals_the_agents(cfg: SystemConfig, feeder: Feeder
     assert max(gaps.values()) < TOL, gaps
     backoffs = np.array([a.backoffs for a in agents])
     assert backoffs.sum() > 0 and np.array_equal(backoffs, batched.backoffs)
+
+
+def test_zone_blocks_are_the_block_diagonal_operator_in_their_order() -> None:
+    """``ZoneBlocks``: blocks of mixed sizes, applied size by size, give the block-diagonal product in the
+    operator's order (``order``), each block's rows alone: a NaN in one block's input stays in that block."""
+    rng = np.random.default_rng(7)
+    blocks = [rng.normal(size=(f, f)) for f in (3, 1, 2, 3, 1, 4)]
+    op = ZoneBlocks(blocks)
+    ordered = [blocks[i] for i in op.order]
+    assert [b.shape[0] for b in ordered] == sorted(b.shape[0] for b in blocks)
+    dense = np.zeros(op.shape)
+    at = np.cumsum([0] + [b.shape[0] for b in ordered])
+    for b, a in zip(ordered, at[:-1], strict=True):
+        dense[a:a + b.shape[0], a:a + b.shape[0]] = b
+    x = rng.normal(size=op.shape[1])
+    assert np.allclose(op @ x, dense @ x, rtol=0, atol=1e-14)
+    x[at[3]] = np.nan  # the first entry of the fourth block in order
+    nan = np.isnan(op @ x)
+    assert nan[at[3]:at[4]].all() and nan.sum() == at[4] - at[3]
 
 
 def test_linear_response_equals_the_plant(cfg: SystemConfig, feeder: Feeder) -> None:

@@ -15,7 +15,8 @@ the zones partition the nodes, the neighbours' boundary multipliers a zone recei
 flat entries of the remote nodes, and the minimiser of all zones is one product with the feeder's
 tree Laplacian in flat numbering. Small feeders use dense operators (a 36-node matrix-vector
 product costs less than the call overhead of a sparse one); above ``dense_below`` nodes they are
-sparse, so the cost per iteration stays linear in the feeder size.
+sparse, so the cost per iteration stays linear in the feeder size, and the zone blocks of the dual
+step are dense per zone, applied as one stacked product per zone size (:class:`ZoneBlocks`).
 
 :class:`BatchedRunner` drives the zones and the plant of one zone mode (``distributed`` or
 ``paper_exact``) period by period as the round machines do in a loss-free run, with the interface of
@@ -51,6 +52,7 @@ if TYPE_CHECKING:
 
 DENSE_BELOW = 200  # flat operators of fewer nodes than this are dense (faster than sparse calls at that size)
 _SUM, _MIN, _MAX = np.add.reduce, np.minimum.reduce, np.maximum.reduce  # the ufuncs' reductions: less call overhead
+_FMAX = np.fmax.reduce  # the largest value that is not NaN (NaN only if all are)
 
 
 _NESTEROV_T = np.ones(1)  # the momentum's t after j steps since a restart: t_0 = 1, t_j+1 = (1 + sqrt(1 + 4 t_j^2)) / 2
@@ -82,6 +84,36 @@ def _rect(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape: tuple[int
 def _operator(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, n: int, dense: bool) -> np.ndarray | sp.csr_matrix:
     """An ``n`` x ``n`` operator from triplets (duplicates summed), dense or CSR."""
     return _rect(rows, cols, vals, (n, n), dense)
+
+
+class ZoneBlocks:
+    """A block-diagonal operator of dense square blocks, applied as one stacked ``matmul`` per block size.
+
+    The zone blocks of the dual step (each zone's inverse on its free nodes) at large feeders: a sparse product
+    costs about one multiply-add per stored entry, the stacked products of equal-size blocks a fraction of it.
+    The operator works on vectors in its own order, the blocks sorted by size (``order``: the input blocks in
+    that order); each block's product is a dense matrix-vector product as the zone agent computes it, so a
+    non-finite entry stays within its zone.
+    """
+
+    def __init__(self, blocks: Sequence[np.ndarray]) -> None:
+        sizes = np.array([b.shape[0] for b in blocks], dtype=np.int64)
+        self.order = np.argsort(sizes, kind="stable")
+        self._groups: list[tuple[int, int, np.ndarray]] = []
+        start = 0
+        for f in np.unique(sizes):
+            members = self.order[sizes[self.order] == f]
+            stop = start + int(f) * len(members)
+            self._groups.append((start, stop, np.stack([blocks[i] for i in members])))
+            start = stop
+        self.shape = (start, start)
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        out = np.empty(self.shape[0])
+        for a, b, stack in self._groups:
+            f = stack.shape[1]
+            np.matmul(stack, x[a:b].reshape(-1, f, 1), out=out[a:b].reshape(-1, f, 1))
+        return out
 
 
 class BatchedZones:
@@ -167,10 +199,10 @@ class BatchedZones:
         # the local step (ZoneAgent.compute_setpoint): each zone's minimiser split into its own multipliers' part
         # and its neighbours' (held at what they sent while the zone steps its own)
         self._local = rule.local_step and rule.mode == ACCELERATED
+        self._tail = 2 * n  # the local step moves the entries after theta's only: the own columns of those
         if self._local:
             coo = m_all.tocoo()
             own = np.tile(self.zone_of, 2)[coo.row] == self._zone_of_y[coo.col]
-            self._tail = 2 * n  # the local step moves the entries after theta's only: the own columns of those
             own &= coo.col >= self._tail
             self._m_own_sparse = sp.csr_matrix((coo.data[own], (coo.row[own], coo.col[own] - self._tail)),
                                                shape=(m_all.shape[0], size_y - self._tail))
@@ -179,19 +211,39 @@ class BatchedZones:
             # zone at once: with a non-finite value about, the step goes sparse. (That keeps a NaN at a one-node
             # zone where the agents keep it; one at a node without BESS spreads differently in the two codes,
             # before the local step too: docs/mutation.md, the batched kernel.)
-            self._block_local = None if self._block is None else sp.csr_matrix(self._block)
+            self._block_local = self._block if not isinstance(self._block, np.ndarray) else sp.csr_matrix(self._block)
         self.y = np.zeros(size_y)
         self._grad = np.zeros(size_y)
         self._step = np.zeros(size_y)
         self._pq = np.zeros((2, n))
         self._pq_b: np.ndarray | None = None
         self._per_zone = np.zeros((6, z_count))  # the terms of every zone's primal residual (the last stays 0)
+        self._per_zone_pq, self._per_zone_energy = self._per_zone[1:3], self._per_zone[3:5]
+        self._views(n, z_count)
         self.reset()
         self.backoffs = np.zeros(z_count, dtype=np.int64)
         self.begin_period(np.zeros(int(self.nodes.max()) + 1), np.zeros(int(self.nodes.max()) + 1),
                           0.5 * (self.energy_min + self.energy_max))
 
     # --- set-up ------------------------------------------------------------------------------------
+    def _views(self, n: int, z: int) -> None:
+        """Views into the gradient and step buffers and index arrays, made once: at IEEE 37 size each view or index
+        array made inside the loop costs about as much as the arithmetic on it (the same operations either way)."""
+        g = self._grad
+        self._g_upper, self._g_lower = g[:n], g[n:2 * n]
+        self._g_pq = g[2 * n:4 * n].reshape(2, n)  # nu upper, rho upper: P, Q minus their upper bounds
+        self._g_pq_b = g[4 * n:4 * n + 2 * z].reshape(2, z)  # nu lower, rho lower at the BESS
+        self._g_energy_max, self._g_energy_min = g[4 * n + 2 * z:4 * n + 3 * z], g[4 * n + 3 * z:]
+        self._g_energy = g[4 * n + 2 * z:].reshape(2, z)
+        self._bess_pq = np.r_[self.bess, n + self.bess]  # the BESS entries of the flat (2, N) minimiser
+        self._slices: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = {}
+        for start in (0, self._tail):
+            rows = None if self._block is None else self._block_rows - start
+            self._slices[start] = (self.diag_steps[start:], g[start:], self._step[start:], rows)
+        self._lower_tail, self._upper_tail = self.lower_bound[self._tail:], self.upper_bound[self._tail:]
+        self._pq_flat = self._pq.reshape(-1)
+        self._coef_index = self._zone_of_y  # the momentum weight of every multiplier is its zone's
+
     def _build_steps(self, models: Sequence[ZoneModel], dense: bool) -> None:
         """The step sizes of ``ZoneAgent._build_steps``, for every zone (they depend on no period data but
         ``K`` and the period, which every period shares)."""
@@ -223,7 +275,7 @@ class BatchedZones:
                 b_rho.append(inv_x.ravel())
         th, nu_a, rho_a, ka = np.concatenate(theta), np.concatenate(nu), np.concatenate(rho), np.array(kappa)
         self.diag_steps = np.r_[th, th, nu_a, rho_a, nu_a[self.bess], rho_a[self.bess], ka, ka]
-        if b_rows:
+        if b_rows and dense:
             # zone blocks on the free nodes' nu upper and rho upper multipliers, stacked: positions in ``_block_rows``
             pos = np.full(n, -1, dtype=np.int64)
             pos[self.free] = np.arange(len(self.free))
@@ -233,6 +285,19 @@ class BatchedZones:
                                     np.r_[np.concatenate(b_nu), np.concatenate(b_rho)], 2 * nf, dense)
             self._block_rows = np.r_[2 * n + self.free, 3 * n + self.free]
             self._block_zone = np.r_[self.zone_of[self.free], self.zone_of[self.free]]
+        elif b_rows:
+            # the same blocks, each zone's nu and rho block dense, applied size by size (ZoneBlocks); the block rows
+            # in the operator's order
+            zones = self.zone_of[[int(r[0]) for r in b_rows]]
+            sizes = [int(np.sqrt(len(r))) for r in b_rows]
+            blocks = [v.reshape(f, f) for v, f in zip(b_nu, sizes, strict=True)] + \
+                     [v.reshape(f, f) for v, f in zip(b_rho, sizes, strict=True)]
+            targets = [r[::f] for r, f in zip(b_rows, sizes, strict=True)]  # each block's flat nodes, in its order
+            targets = [2 * n + t for t in targets] + [3 * n + t for t in targets]
+            self._block = ZoneBlocks(blocks)
+            self._block_rows = np.concatenate([targets[i] for i in self._block.order])
+            zone_twice = np.r_[zones, zones]
+            self._block_zone = np.repeat(zone_twice[self._block.order], [blocks[i].shape[0] for i in self._block.order])
 
     def reset(self) -> None:
         """Cold start: all multipliers to zero, no momentum."""
@@ -285,16 +350,16 @@ class BatchedZones:
             # was about 4 us per iteration faster but moved restart decisions at ties, 8e-6 p.u. apart by the day's end
             n, y, t0 = self.n, self.y, self._tail
             # every multiplier has a column in the minimiser, so a non-finite one shows in ``pq`` too
-            finite = math.isfinite(_SUM(pq, axis=None))
+            finite = math.isfinite(_SUM(self._pq_flat))
             held = y[t0:]
-            self._bound_gradient(pq, pq[:, self.bess], self._grad)
-            stepped = np.add(held, self._step_of(self._grad, self._block if finite else self._block_local, t0))
-            np.maximum(stepped, self.lower_bound[t0:], out=stepped)
-            np.minimum(stepped, self.upper_bound[t0:], out=stepped)
+            self._bound_gradient(pq, self._pq_flat.take(self._bess_pq).reshape(2, self.z))
+            stepped = np.add(held, self._step_of(self._block if finite else self._block_local, t0))
+            np.maximum(stepped, self._lower_tail, out=stepped)
+            np.minimum(stepped, self._upper_tail, out=stepped)
             own = self._m_own if finite else self._m_own_sparse
             pq -= (own @ np.subtract(stepped, held, out=held)).reshape(2, n)  # held: now the step taken
             y[t0:] = stepped
-        pq_b = pq[:, self.bess]
+        pq_b = self._pq_flat.take(self._bess_pq).reshape(2, self.z)
         self._pq_b = pq_b
         if not math.isfinite(_SUM(pq_b, axis=None)):  # ZoneAgent.limit: a non-finite command becomes 0
             pq_b = np.where(np.isfinite(pq_b), pq_b, 0.0)
@@ -307,15 +372,12 @@ class BatchedZones:
         pq, pq_b = self._pq, self._pq_b
         if pq_b is None:
             raise ProtocolError("BatchedZones.update before compute_setpoints")
-        n, z, h = self.n, self.z, self.period_h
         v = np.asarray(v_nodes_pu, dtype=float)
-        g = self._grad
-        np.subtract(v, self.v_upper, out=g[:n])
-        np.subtract(self.v_lower, v, out=g[n:2 * n])
+        np.subtract(v, self.v_upper, out=self._g_upper)
+        np.subtract(self.v_lower, v, out=self._g_lower)
         y = self.y
-        self._bound_gradient(pq, pq_b, g)
-        step = self._step_of(g)
-        y_new = np.add(y, step)
+        self._bound_gradient(pq, pq_b)
+        y_new = np.add(y, self._step_of())
         np.maximum(y_new, self.lower_bound, out=y_new)
         np.minimum(y_new, self.upper_bound, out=y_new)
         if self.rule.mode == ACCELERATED:
@@ -329,9 +391,7 @@ class BatchedZones:
                 self._since_bound = int(since.max())
                 if self._since_bound >= len(_NESTEROV_COEF):
                     _extend_nesterov(self._since_bound)
-            coef = _NESTEROV_COEF[since]
-            ahead[:4 * n].reshape(4, n)[...] *= np.repeat(coef, self._sizes)  # per zone, on every block
-            ahead[4 * n:].reshape(4, z)[...] *= coef
+            ahead *= _NESTEROV_COEF[since].take(self._coef_index)  # per zone, on every block
             y_next = np.add(y_new, ahead, out=ahead)
             np.maximum(y_next, self.lower_bound, out=y_next)
             np.minimum(y_next, self.upper_bound, out=y_next)
@@ -340,48 +400,47 @@ class BatchedZones:
         self._y_prev = y_new
         self.y = y_next
         if self._v_prev is None:
-            dv = np.full(z, np.inf)
+            dv = np.full(self.z, np.inf)
         else:
             dv = np.maximum.reduceat(np.abs(v - self._v_prev), self._starts)
         self._v_prev = v
         abs_pq = np.abs(pq)
         free_pq = np.maximum(abs_pq[0], abs_pq[1])
         free_pq[self.bess] = -np.inf  # only the free nodes' |P|, |Q| (set, not added: an infinite one stays inf)
-        node = np.maximum(np.maximum(g[:n], g[n:2 * n]), free_pq)
+        node = np.maximum(np.maximum(self._g_upper, self._g_lower), free_pq)
         per_zone = self._per_zone  # rows: the zone's nodes, |P_b| - P_max, |Q_b| - Q_max, the energy bounds / dT, 0
         np.maximum.reduceat(node, self._starts, out=per_zone[0])
-        np.subtract(np.abs(pq_b, out=per_zone[1:3]), self._pq_max, out=per_zone[1:3])
-        np.divide(g[4 * n + 2 * z:].reshape(2, z), h, out=per_zone[3:5])
-        residual = np.maximum.reduce(per_zone, axis=0)
-        # per zone, as each agent tests its own (a NaN residual in one zone must not hide another's)
-        if self._watch and (residual > self.rule.divergence_residual_pu).any():
+        np.subtract(np.abs(pq_b, out=self._per_zone_pq), self._pq_max, out=self._per_zone_pq)
+        np.divide(self._g_energy, self.period_h, out=self._per_zone_energy)
+        residual = _MAX(per_zone, axis=0)
+        # per zone, as each agent tests its own (a NaN residual in one zone must not hide another's: fmax skips NaN)
+        if self._watch and _FMAX(residual) > self.rule.divergence_residual_pu:
             self._back_off(residual)
         return dv, residual
 
-    def _bound_gradient(self, pq: np.ndarray, pq_b: np.ndarray, g: np.ndarray) -> None:
-        """``ZoneAgent._bound_gradient`` of every zone: the P, Q and energy residuals at the minimiser into ``g``
-        (every entry after the voltage blocks)."""
-        n, z, h = self.n, self.z, self.period_h
-        np.subtract(pq, self._pq_hi, out=g[2 * n:4 * n].reshape(2, n))
-        np.subtract(self._neg_pq_max, pq_b, out=g[4 * n:4 * n + 2 * z].reshape(2, z))
-        energy_next = self.energy - h * pq_b[0]
-        np.subtract(energy_next, self.energy_max, out=g[4 * n + 2 * z:4 * n + 3 * z])
-        np.subtract(self.energy_min, energy_next, out=g[4 * n + 3 * z:])
+    def _bound_gradient(self, pq: np.ndarray, pq_b: np.ndarray) -> None:
+        """``ZoneAgent._bound_gradient`` of every zone: the P, Q and energy residuals at the minimiser into the
+        gradient (every entry after the voltage blocks)."""
+        np.subtract(pq, self._pq_hi, out=self._g_pq)
+        np.subtract(self._neg_pq_max, pq_b, out=self._g_pq_b)
+        energy_next = self.energy - self.period_h * pq_b[0]
+        np.subtract(energy_next, self.energy_max, out=self._g_energy_max)
+        np.subtract(self.energy_min, energy_next, out=self._g_energy_min)
 
-    def _step_of(self, g: np.ndarray, block_operator: np.ndarray | sp.csr_matrix | None = None,
-                 start: int = 0) -> np.ndarray:
-        """``ZoneAgent._step`` of every zone: per-node steps, the zone blocks (``block_operator``, by default the
-        kernel's own), halved where a zone backed off; of the entries from ``start`` on (the blocks lie after
-        theta's entries)."""
-        step = np.multiply(self.diag_steps[start:], g[start:], out=self._step[start:])
+    def _step_of(self, block_operator: np.ndarray | sp.csr_matrix | None = None, start: int = 0) -> np.ndarray:
+        """``ZoneAgent._step`` of every zone on the gradient: per-node steps, the zone blocks (``block_operator``, by
+        default the kernel's own), halved where a zone backed off; of the entries from ``start`` (0 or the local
+        step's tail: the blocks lie after theta's entries)."""
+        diag, g, step, rows = self._slices[start]
+        np.multiply(diag, g, out=step)
         factor = self._step_factor
         if self._backed_off:
             step *= factor[self._zone_of_y[start:]]
-        if self._block is not None:
-            block = (self._block if block_operator is None else block_operator) @ g[self._block_rows]
+        if rows is not None:
+            block = (self._block if block_operator is None else block_operator) @ self._grad.take(self._block_rows)
             if self._backed_off:
                 block = factor[self._block_zone] * block
-            step[self._block_rows - start] = block
+            step[rows] = block
         return step
 
     def _back_off(self, residual: np.ndarray) -> None:
@@ -427,6 +486,8 @@ class _LinearResponse:
         if self.dense:
             self.sensitivity = np.hstack([feeder.r_columns(self.index), feeder.x_columns(self.index)])[self.nodes]
         self.base = np.ones(len(self.nodes))
+        self._applied = np.zeros((2, len(self.index)))
+        self._applied_flat = self._applied.reshape(-1)
 
     def begin_period(self) -> None:
         """The voltages without BESS of the plant's current operating point, and its inverters' P range."""
@@ -440,16 +501,20 @@ class _LinearResponse:
     def voltage(self, p_pu: np.ndarray, q_pu: np.ndarray) -> np.ndarray:
         """The voltages at ``nodes`` with the setpoints applied through the inverter limits, as ``Plant.measure``
         (``battery.limit_setpoints`` with this period's P range; a test checks them equal)."""
+        applied = self._applied  # (2, k): the applied P and Q, one vector for the dense product
+        p, q = applied[0], applied[1]
         if not math.isfinite(_SUM(p_pu) + _SUM(q_pu)):  # a NaN or an infinity (or an overflow: the same result)
             plant = self.plant
-            applied = limit_setpoints(plant.cfg.bess, plant.energy_puh, p_pu, q_pu, plant.cfg.control.period_h)
-            p, q = applied.p_pu, applied.q_pu
+            limited = limit_setpoints(plant.cfg.bess, plant.energy_puh, p_pu, q_pu, plant.cfg.control.period_h)
+            p[:], q[:] = limited.p_pu, limited.q_pu
         else:
-            p = np.minimum(np.maximum(p_pu, self.p_lower), self.p_upper)
+            np.maximum(p_pu, self.p_lower, out=p)
+            np.minimum(p, self.p_upper, out=p)
             q_limit = np.sqrt(np.maximum(self.s_sq - p**2, 0.0))
-            q = np.minimum(np.maximum(q_pu, -q_limit), q_limit)
+            np.maximum(q_pu, -q_limit, out=q)
+            np.minimum(q, q_limit, out=q)
         if self.dense:
-            return self.base + self.sensitivity @ np.concatenate((p, q))
+            return self.base + self.sensitivity @ self._applied_flat
         f = self.plant.feeder
         injection = np.zeros((f.m, 2))  # P and Q columns, one triangular solve for both
         np.add.at(injection, (self.index, 0), p)
