@@ -32,6 +32,23 @@ from grid_sim_node.numbering import node_number, node_numbers
 DENSE_BELOW = 200  # feeders of fewer nodes than this apply their path matrix dense (see the module docstring)
 
 
+@dataclass(frozen=True)
+class TreeWalk:
+    """A depth-first walk of the feeder's tree, in reduced numbering.
+
+    Node ``k``'s subtree is the preorder range ``first[k] : first[k] + size[k]``, so a subtree sum (the flow
+    on branch ``k``) is a difference of two prefix sums in preorder. In the Euler tour (``2 m`` steps) the walk
+    enters ``k`` at step ``enter[k]`` and leaves it at ``leave[k]``; with ``+w`` at every entry and ``-w`` at
+    every exit, the prefix sum at ``enter[k]`` is the sum of ``w`` along the root path of ``k``. Both are numpy
+    prefix sums, linear in the feeder size, without a sparse solve.
+    """
+
+    first: np.ndarray
+    size: np.ndarray
+    enter: np.ndarray
+    leave: np.ndarray
+
+
 @dataclass
 class Feeder:
     """Sparse operators of a radial feeder built from a :class:`BusTable`."""
@@ -128,6 +145,31 @@ class Feeder:
         """Grounded tree Laplacian ``A^T diag(w) A``; ``w = 1/r`` gives ``R^-1``."""
         a = self.incidence
         return (a.T @ sp.diags(weight_per_branch) @ a).tocsr()
+
+    def tree_walk(self) -> TreeWalk:
+        """The depth-first walk of the tree (:class:`TreeWalk`), children in node order."""
+        m, parent = self.m, self.parent_reduced
+        children: list[list[int]] = [[] for _ in range(m + 1)]  # entry m: the root's
+        for k in range(m):
+            children[int(parent[k]) if parent[k] >= 0 else m].append(k)
+        first, size = np.zeros(m, dtype=np.int64), np.ones(m, dtype=np.int64)
+        enter, leave = np.zeros(m, dtype=np.int64), np.zeros(m, dtype=np.int64)
+        for k in range(m - 1, -1, -1):  # children after parents: sizes from the leaves up
+            if parent[k] >= 0:
+                size[parent[k]] += size[k]
+        order, step = 0, 0
+        stack: list[tuple[int, bool]] = [(k, False) for k in reversed(children[m])]
+        while stack:
+            k, done = stack.pop()
+            if done:
+                leave[k] = step
+            else:
+                first[k], enter[k] = order, step
+                order += 1
+                stack.append((k, True))
+                stack.extend((c, False) for c in reversed(children[k]))
+            step += 1
+        return TreeWalk(first, size, enter, leave)
 
     def neighbours(self) -> list[list[int]]:
         """Adjacency lists in reduced numbering (the root excluded)."""

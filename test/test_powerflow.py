@@ -90,3 +90,22 @@ def test_dense_path_matrix_of_a_small_feeder_gives_the_sparse_solves(cfg, feeder
         assert dense_res.sweeps == sparse_res.sweeps
     big = Feeder(synthetic_buses(DENSE_BELOW))
     assert big._path is None and big._flows is None
+
+
+def test_tree_walk_sums_equal_the_triangular_solves(feeder):
+    """``Feeder.tree_walk``: subtree sums (differences of preorder prefix sums) are minus the branch flows, and
+    Euler-tour prefix sums are the root-path sums, on IEEE 37 and on a 3,000-bus feeder; every node is entered
+    once, left after its subtree, and the preorder ranges nest."""
+    rng = np.random.default_rng(5)
+    for f in (feeder, Feeder(synthetic_buses(3000, seed=2))):
+        walk, m = f.tree_walk(), f.m
+        assert sorted(walk.first) == list(range(m)) and sorted(np.r_[walk.enter, walk.leave]) == list(range(2 * m))
+        assert np.array_equal(walk.leave - walk.enter, 2 * walk.size - 1)
+        injection = rng.normal(size=m)
+        prefix = np.r_[0.0, np.cumsum(injection[np.argsort(walk.first)])]
+        subtree = prefix[walk.first + walk.size] - prefix[walk.first]
+        np.testing.assert_allclose(-subtree, f.branch_flows(injection), rtol=0, atol=1e-12)
+        per_branch = rng.normal(size=m)
+        tour = np.zeros(2 * m)
+        tour[walk.enter], tour[walk.leave] = per_branch, -per_branch
+        np.testing.assert_allclose(np.cumsum(tour)[walk.enter], f.path_sum(per_branch), rtol=0, atol=1e-11)

@@ -474,7 +474,9 @@ class _LinearResponse:
     """Voltages of the LinDistFlow plant at given nodes for BESS setpoints: base voltages plus ``R p + X q``.
 
     Dense rows of ``[R X]`` at the BESS columns when they are small (``len(nodes) k < dense_entries``), else
-    two sparse triangular solves over the tree (linear in the feeder size).
+    prefix sums over a walk of the tree (:meth:`~grid_sim_node.feeder.Feeder.tree_walk`: the branch flows as
+    subtree sums, the voltage drops as root-path sums; linear in the feeder size, without the plant's sparse
+    solves, which cost about twice as much at 10,000 buses; a test checks them equal).
     """
 
     def __init__(self, plant: Plant, nodes: np.ndarray, dense_entries: int = 40_000) -> None:
@@ -485,6 +487,18 @@ class _LinearResponse:
         self.dense = len(self.nodes) * len(self.index) < dense_entries
         if self.dense:
             self.sensitivity = np.hstack([feeder.r_columns(self.index), feeder.x_columns(self.index)])[self.nodes]
+        else:
+            walk, m = feeder.tree_walk(), feeder.m
+            # prefix sums of the P and Q injections in preorder, one row each with a leading 0: the flow on
+            # branch k is minus its subtree's injection, prefix[first] - prefix[first + size]
+            self._prefix = np.zeros((2, m + 1))
+            self._inject_at = walk.first[self.index] + 1
+            self._from = np.r_[walk.first, m + 1 + walk.first]
+            self._to = np.r_[walk.first + walk.size, m + 1 + walk.first + walk.size]
+            self._tour = np.zeros(2 * m)
+            self._enter, self._leave = walk.enter, walk.leave
+            self._enter_at_nodes = walk.enter[self.nodes]
+            self._r, self._x = feeder.r, feeder.x
         self.base = np.ones(len(self.nodes))
         self._applied = np.zeros((2, len(self.index)))
         self._applied_flat = self._applied.reshape(-1)
@@ -515,12 +529,18 @@ class _LinearResponse:
             np.minimum(q, q_limit, out=q)
         if self.dense:
             return self.base + self.sensitivity @ self._applied_flat
-        f = self.plant.feeder
-        injection = np.zeros((f.m, 2))  # P and Q columns, one triangular solve for both
-        np.add.at(injection, (self.index, 0), p)
-        np.add.at(injection, (self.index, 1), q)
-        flows = f.branch_flows(injection)
-        return self.base - f.path_sum(f.r * flows[:, 0] + f.x * flows[:, 1])[self.nodes]
+        prefix = self._prefix
+        prefix.fill(0.0)
+        prefix[:, self._inject_at] = applied  # one BESS per node (the config refuses a node listed twice)
+        np.cumsum(prefix, axis=1, out=prefix)
+        flat = prefix.reshape(-1)
+        flows = (flat.take(self._from) - flat.take(self._to)).reshape(2, -1)  # P, Q on every branch
+        drop = self._r * flows[0] + self._x * flows[1]  # r P + x Q per branch
+        tour = self._tour
+        tour[self._enter] = drop
+        tour[self._leave] = -drop
+        np.cumsum(tour, out=tour)
+        return self.base - tour.take(self._enter_at_nodes)
 
 
 class BatchedRunner:
