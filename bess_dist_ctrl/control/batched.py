@@ -241,6 +241,10 @@ class BatchedZones:
             rows = None if self._block is None else self._block_rows - start
             self._slices[start] = (self.diag_steps[start:], g[start:], self._step[start:], rows)
         self._lower_tail, self._upper_tail = self.lower_bound[self._tail:], self.upper_bound[self._tail:]
+        self._g_voltage = g[:2 * n].reshape(2, n)
+        self._node_terms = np.zeros((4, n))
+        self._node_terms_flat = self._node_terms.reshape(-1)
+        self._bess_terms = np.r_[2 * n + self.bess, 3 * n + self.bess]
         self._pq_flat = self._pq.reshape(-1)
         self._coef_index = self._zone_of_y  # the momentum weight of every multiplier is its zone's
 
@@ -325,7 +329,7 @@ class BatchedZones:
         base[1] = np.asarray(q_base, dtype=float)[self.nodes]
         base[0, self.bess] += self.k_weight * h * (self.energy_ref - self.energy)
         base[0] /= self.c
-        self._neg_base = -base
+        self._neg_base = -base.reshape(-1)  # flat, as the minimiser's product
         self.p_lower, self.p_upper = power_bounds(self.p_max, self.energy, self.energy_min, self.energy_max, h)
         self._sp_lower = np.vstack([self.p_lower, -self.q_max])  # ZoneAgent.limit: the P range, |Q| <= Q_max
         self._sp_upper = np.vstack([self.p_upper, self.q_max])
@@ -342,24 +346,25 @@ class BatchedZones:
 
     def compute_setpoints(self) -> tuple[np.ndarray, np.ndarray]:
         """Every zone's Lagrangian minimiser (kept for the update) and its BESS setpoint within the limits."""
-        pq = np.subtract(self._neg_base, (self._minimiser @ self.y).reshape(2, self.n), out=self._pq)
+        pq, pq_flat = self._pq, self._pq_flat
+        np.subtract(self._neg_base, self._minimiser @ self.y, out=pq_flat)
         if self._local:
             # every zone's own multipliers stepped (the entries after theta's: the voltages are the plant's to
             # measure); the neighbours' part stays as they sent it, so the minimiser moves by the own columns only.
             # The same operations as ZoneAgent's, in its order: a reordered form (one affine map of the minimiser)
             # was about 4 us per iteration faster but moved restart decisions at ties, 8e-6 p.u. apart by the day's end
-            n, y, t0 = self.n, self.y, self._tail
+            y, t0 = self.y, self._tail
             # every multiplier has a column in the minimiser, so a non-finite one shows in ``pq`` too
-            finite = math.isfinite(_SUM(self._pq_flat))
+            finite = math.isfinite(_SUM(pq_flat))
             held = y[t0:]
-            self._bound_gradient(pq, self._pq_flat.take(self._bess_pq).reshape(2, self.z))
+            self._bound_gradient(pq, pq_flat.take(self._bess_pq).reshape(2, self.z))
             stepped = np.add(held, self._step_of(self._block if finite else self._block_local, t0))
             np.maximum(stepped, self._lower_tail, out=stepped)
             np.minimum(stepped, self._upper_tail, out=stepped)
             own = self._m_own if finite else self._m_own_sparse
-            pq -= (own @ np.subtract(stepped, held, out=held)).reshape(2, n)  # held: now the step taken
+            pq_flat -= own @ np.subtract(stepped, held, out=held)  # held: now the step taken
             y[t0:] = stepped
-        pq_b = self._pq_flat.take(self._bess_pq).reshape(2, self.z)
+        pq_b = pq_flat.take(self._bess_pq).reshape(2, self.z)
         self._pq_b = pq_b
         if not math.isfinite(_SUM(pq_b, axis=None)):  # ZoneAgent.limit: a non-finite command becomes 0
             pq_b = np.where(np.isfinite(pq_b), pq_b, 0.0)
@@ -404,10 +409,11 @@ class BatchedZones:
         else:
             dv = np.maximum.reduceat(np.abs(v - self._v_prev), self._starts)
         self._v_prev = v
-        abs_pq = np.abs(pq)
-        free_pq = np.maximum(abs_pq[0], abs_pq[1])
-        free_pq[self.bess] = -np.inf  # only the free nodes' |P|, |Q| (set, not added: an infinite one stays inf)
-        node = np.maximum(np.maximum(self._g_upper, self._g_lower), free_pq)
+        terms = self._node_terms  # rows: V - V_max, V_min - V, |P|, |Q| at every flat node
+        terms[:2] = self._g_voltage
+        np.abs(pq, out=terms[2:])
+        self._node_terms_flat.put(self._bess_terms, -np.inf)  # only the free nodes' |P|, |Q| (set, not added)
+        node = _MAX(terms, axis=0)
         per_zone = self._per_zone  # rows: the zone's nodes, |P_b| - P_max, |Q_b| - Q_max, the energy bounds / dT, 0
         np.maximum.reduceat(node, self._starts, out=per_zone[0])
         np.subtract(np.abs(pq_b, out=self._per_zone_pq), self._pq_max, out=self._per_zone_pq)
