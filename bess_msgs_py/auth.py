@@ -22,7 +22,7 @@ import hmac
 import json
 import os
 import stat
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
@@ -49,18 +49,6 @@ def _header(run_id: str, topic: str, dims: cdr.Dims) -> bytes:
     return b"\x00".join((run_id.encode("utf-8"), topic.encode("utf-8"), layout.encode("utf-8"), b""))
 
 
-def _mac(key: bytes, covered: bytes) -> str:
-    """The tag of ``covered`` under ``key``: keyed BLAKE2b with a 256-bit digest (RFC 7693's MAC mode, in
-    Python's standard library), as 64 hex digits. Measured in the nodes, HMAC-SHA256 through OpenSSL cost
-    about twice as much per packet (docs/security.md)."""
-    return hashlib.blake2b(covered, key=key, digest_size=32).hexdigest()
-
-
-def _digest(key: bytes, run_id: str, topic: str, dims: cdr.Dims, data: np.ndarray | memoryview | bytes) -> str:
-    payload = data.tobytes() if isinstance(data, np.ndarray) else bytes(data)
-    return _mac(key, _header(run_id, topic, dims) + payload)
-
-
 @dataclass(frozen=True)
 class Authenticator:
     """One node's keys: it signs what it sends and verifies what it receives."""
@@ -68,6 +56,10 @@ class Authenticator:
     node: str
     run_id: str
     keys: dict[str, bytes]  # peer node -> key of the link
+    # (peer, topic) -> (dims, the keyed hash with this run's header for them absorbed): a topic's layout rarely
+    # changes, and the dims tuple of one layout is one object (the CDR plans and the message layouts cache it)
+    _started: dict[tuple[str, str], tuple[cdr.Dims, object]] = field(default_factory=dict, compare=False,
+                                                                      repr=False)
 
     @classmethod
     def load(cls, directory: Path | str, node: str, run_id: str = "") -> Authenticator:
@@ -101,12 +93,24 @@ class Authenticator:
         if missing:
             raise ConfigError(where, "keystore", f"{self.node} has no key for its link(s) to {missing}")
 
+    def _tag(self, peer: str, topic: str, dims: cdr.Dims, values: np.ndarray) -> bytes:
+        """The 64 hex digits of the tag of ``values`` on ``topic`` with ``dims`` under the link to ``peer``: keyed
+        BLAKE2b with a 256-bit digest (RFC 7693's MAC mode, in Python's standard library) of the header and the
+        data, continued from the hash state of the header, made once per layout. Measured in the nodes,
+        HMAC-SHA256 through OpenSSL cost about twice as much per packet (docs/security.md)."""
+        started = self._started.get((peer, topic))
+        if started is None or started[0] is not dims:
+            state = hashlib.blake2b(key=self.keys[peer], digest_size=32)
+            state.update(_header(self.run_id, topic, dims))
+            started = self._started[(peer, topic)] = (dims, state)
+        state = started[1].copy()
+        state.update(values)
+        return state.hexdigest().encode()
+
     def sign(self, topic: str, dims: cdr.Dims, data: np.ndarray, receivers: list[str] | tuple[str, ...]) -> bytes:
         """The CDR bytes of the message with one tag per receiver."""
         values = np.ascontiguousarray(data, dtype="<f8")
-        covered = _header(self.run_id, topic, dims) + values.tobytes()
-        return cdr.encode_tagged(dims, values, [(_tag_head(r, self.run_id),
-                                                 _mac(self.keys[r], covered).encode())
+        return cdr.encode_tagged(dims, values, [(_tag_head(r, self.run_id), self._tag(r, topic, dims, values))
                                                 for r in receivers])
 
     def verify(self, topic: str, raw: bytes, sender: str) -> cdr.ArrayView:
@@ -125,11 +129,10 @@ class Authenticator:
         run_id = head[len(mine):-1]
         if run_id != self.run_id:
             raise MessageRejected(topic, f"from run {run_id}, not this run ({self.run_id}): replayed or stale")
-        key = self.keys.get(sender)
-        if key is None:
+        if sender not in self.keys:
             raise MessageRejected(topic, f"no key for the link {sender} -> {self.node}")
         # bytes against bytes: a corrupted tag may hold anything, compare_digest refuses non-ASCII str
-        if not hmac.compare_digest(_digest(key, run_id, topic, view.dims, view.data).encode(), digits):
+        if not hmac.compare_digest(self._tag(sender, topic, view.dims, view.data), digits):
             raise MessageRejected(topic, f"tag does not verify: not from {sender}, or altered on the way")
         return view
 

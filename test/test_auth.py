@@ -62,6 +62,32 @@ def test_a_genuine_tag_verifies_and_the_message_stays_a_standard_float64_multi_a
     plant.verify(SETPOINT_25, raw, "bess_ctrl_25")
 
 
+def test_the_tag_is_keyed_blake2b_of_run_topic_layout_and_data_whatever_was_signed_before(keys):
+    """Known answer, computed here from the documented cover (run id, topic, the data blocks' labels and sizes,
+    the float64 data) under the link's key from the key file; the hash state a node keeps per topic and layout
+    follows a change of layout on the topic, and a tag for one topic does not verify on another."""
+    import hashlib
+    import json
+
+    directory, run_id = keys
+    zone, plant = Authenticator.load(directory, "bess_ctrl_21"), Authenticator.load(directory, "grid_sim")
+    key = bytes.fromhex(json.loads(keystore_file(directory, "bess_ctrl_21").read_text())["keys"]["grid_sim"])
+    topic = topics.multipliers(21)
+    for message in (Multipliers(2, 7, 3.5, [20, 21], [0.1, -0.2], [0.3, 0.0]),
+                    Multipliers(2, 8, 3.6, [20, 21, 22], [0.1, -0.2, 0.5], [0.3, 0.0, 0.25]),  # another layout
+                    Multipliers(2, 9, 3.7, [20, 21], [0.4, -0.2], [0.3, 0.1])):  # the first one's again
+        dims, data = message.dims_and_data()
+        layout = "\x1f".join(f"{label}:{size}" for label, size, _ in dims)
+        cover = b"\x00".join((run_id.encode(), topic.encode(), layout.encode(), b"")) + data.astype("<f8").tobytes()
+        expected = hashlib.blake2b(cover, key=key, digest_size=32).hexdigest()
+        raw = zone.sign(topic, dims, data, ["grid_sim"])
+        label = cdr.decode(raw).dims[-1][0]
+        assert label == f"mac:grid_sim:{run_id}:{expected}"
+        assert plant.verify(topic, raw, "bess_ctrl_21").dims == dims
+        with pytest.raises(MessageRejected, match="does not verify"):
+            plant.verify(topics.multipliers(16), raw, "bess_ctrl_21")
+
+
 def test_forged_unsigned_wrongly_keyed_replayed_and_impersonating_packets_are_rejected(keys, cfg, tmp_path):
     directory, _ = keys
     plant = Authenticator.load(directory, "grid_sim")
