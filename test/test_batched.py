@@ -85,6 +85,7 @@ def test_sparse_operators_equal_the_agents(cfg: SystemConfig, feeder: Feeder) ->
     """The sparse path that large feeders take, on IEEE 37."""
     agents, batched = agents_and_kernel(cfg, feeder, "distributed", dense_below=0)
     assert not isinstance(batched._minimiser, np.ndarray)
+    assert isinstance(batched._block, ZoneBlocks)  # each zone's block dense, applied size by size
     plant = Plant(cfg, feeder, "lindistflow", cfg.static.soc_initial)
     plant.set_operating_point(*static_injections(cfg))
     gaps = _lockstep(cfg, feeder, agents, batched, plant, 120)
@@ -125,6 +126,20 @@ def test_zone_blocks_are_the_block_diagonal_operator_in_their_order() -> None:
     x[at[3]] = np.nan  # the first entry of the fourth block in order
     nan = np.isnan(op @ x)
     assert nan[at[3]:at[4]].all() and nan.sum() == at[4] - at[3]
+
+
+def test_a_large_feeders_response_walks_the_tree(cfg: SystemConfig) -> None:
+    """By default the voltages of a feeder with many nodes and batteries come from the tree walk, not from a dense
+    sensitivity matrix (at 10,000 buses and 1,164 BESS that would hold 23 million entries), and equal the plant's."""
+    syn, feeder = _synthetic(cfg, 2000, 25)
+    plant = Plant(syn, feeder, "lindistflow", 0.5)
+    plant.set_operating_point(*injections(syn, 0.0, 0.2))
+    nodes = np.arange(feeder.m)
+    response = _LinearResponse(plant, nodes)
+    assert len(nodes) * len(syn.bess.nodes) >= 40_000 and not response.dense
+    response.begin_period()
+    p, q = np.random.default_rng(11).uniform(-0.05, 0.05, (2, len(syn.bess.nodes)))
+    assert np.abs(response.voltage(p, q) - plant.measure(p, q).voltage_pu[nodes + 1]).max() < TOL
 
 
 def test_linear_response_equals_the_plant(cfg: SystemConfig, feeder: Feeder) -> None:
