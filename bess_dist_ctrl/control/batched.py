@@ -128,7 +128,6 @@ class BatchedZones:
         z_count = len(models)
         sizes = np.array([len(mo.nodes) for mo in models], dtype=np.int64)
         self.offsets = np.r_[0, np.cumsum(sizes)].astype(np.int64)
-        self._sizes = sizes
         self._starts = self.offsets[:-1]
         n = int(self.offsets[-1])
         self.n, self.z = n, z_count
