@@ -245,7 +245,6 @@ class BatchedZones:
         self._node_terms_flat = self._node_terms.reshape(-1)
         self._bess_terms = np.r_[2 * n + self.bess, 3 * n + self.bess]
         self._pq_flat = self._pq.reshape(-1)
-        self._coef_index = self._zone_of_y  # the momentum weight of every multiplier is its zone's
 
     def _build_steps(self, models: Sequence[ZoneModel], dense: bool) -> None:
         """The step sizes of ``ZoneAgent._build_steps``, for every zone (they depend on no period data but
@@ -260,7 +259,8 @@ class BatchedZones:
         s = r.scale
         theta, nu, rho, kappa = [], [], [], []
         b_rows, b_cols, b_nu, b_rho = [], [], [], []
-        for mo, off in zip(models, self._starts, strict=True):
+        b_zone, b_free = [], []  # per block: its zone, its free nodes in flat numbering
+        for zone, (mo, off) in enumerate(zip(models, self._starts, strict=True)):
             nz = len(mo.nodes)
             own_r, own_x = mo.lap_r[:, :nz], mo.lap_x[:, :nz]
             theta.append(r.voltage_scale / (mo.path_r / c + mo.path_x))
@@ -276,6 +276,8 @@ class BatchedZones:
                 b_cols.append(jj.ravel())
                 b_nu.append(inv_r.ravel())
                 b_rho.append(inv_x.ravel())
+                b_zone.append(zone)
+                b_free.append(off + free)
         th, nu_a, rho_a, ka = np.concatenate(theta), np.concatenate(nu), np.concatenate(rho), np.array(kappa)
         self.diag_steps = np.r_[th, th, nu_a, rho_a, nu_a[self.bess], rho_a[self.bess], ka, ka]
         if b_rows and dense:
@@ -291,16 +293,12 @@ class BatchedZones:
         elif b_rows:
             # the same blocks, each zone's nu and rho block dense, applied size by size (ZoneBlocks); the block rows
             # in the operator's order
-            zones = self.zone_of[[int(r[0]) for r in b_rows]]
-            sizes = [int(np.sqrt(len(r))) for r in b_rows]
-            blocks = [v.reshape(f, f) for v, f in zip(b_nu, sizes, strict=True)] + \
-                     [v.reshape(f, f) for v, f in zip(b_rho, sizes, strict=True)]
-            targets = [r[::f] for r, f in zip(b_rows, sizes, strict=True)]  # each block's flat nodes, in its order
-            targets = [2 * n + t for t in targets] + [3 * n + t for t in targets]
+            blocks = [v.reshape(len(f), len(f)) for v, f in zip(b_nu + b_rho, b_free + b_free, strict=True)]
+            targets = [2 * n + f for f in b_free] + [3 * n + f for f in b_free]  # the nu blocks' rows, the rho ones'
+            zones = b_zone + b_zone
             self._block = ZoneBlocks(blocks)
             self._block_rows = np.concatenate([targets[i] for i in self._block.order])
-            zone_twice = np.r_[zones, zones]
-            self._block_zone = np.repeat(zone_twice[self._block.order], [blocks[i].shape[0] for i in self._block.order])
+            self._block_zone = np.concatenate([np.full(len(targets[i]), zones[i]) for i in self._block.order])
 
     def reset(self) -> None:
         """Cold start: all multipliers to zero, no momentum."""
@@ -395,7 +393,7 @@ class BatchedZones:
                 self._since_bound = int(since.max())
                 if self._since_bound >= len(_NESTEROV_COEF):
                     _extend_nesterov(self._since_bound)
-            ahead *= _NESTEROV_COEF[since].take(self._coef_index)  # per zone, on every block
+            ahead *= _NESTEROV_COEF[since].take(self._zone_of_y)  # per zone, on every block
             y_next = np.add(y_new, ahead, out=ahead)
             np.maximum(y_next, self.lower_bound, out=y_next)
             np.minimum(y_next, self.upper_bound, out=y_next)
