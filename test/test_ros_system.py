@@ -226,7 +226,14 @@ def test_ctrl_c_stops_every_process_and_leaves_a_readable_bag(cfg, tmp_path):
         time.sleep(0.2)
     time.sleep(10.0)  # well into the day case
     proc.send_signal(2)
-    _, err = proc.communicate(timeout=60)
+    try:
+        _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        # let it end what it is doing (at the latest with the day), so that the next test starts on a quiet machine,
+        # and show what bringup was doing meanwhile
+        _, err = proc.communicate(timeout=300)
+        log = "\n".join(line for line in err.splitlines() if "periods/s" not in line)  # without the progress lines
+        pytest.fail(f"bringup took more than 60 s to stop after SIGINT (exit {proc.returncode}):\n{log[-4000:]}")
     assert proc.returncode == 130, err[-3000:]
     assert (bag / "metadata.yaml").is_file()
     msgs = read_bag(bag)
