@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import signal
 import subprocess
 import sys
 from collections import defaultdict
@@ -61,11 +62,13 @@ def bringup_failed(proc: subprocess.Popen, what: str) -> str:
 
 
 def start_bringup(bag: Path, mode: str, case: str = "static", env: dict[str, str] | None = None,
-                  extra: list[str] | None = None) -> subprocess.Popen:
+                  extra: list[str] | None = None, sigint_ignored: bool = False) -> subprocess.Popen:
+    """Start bringup; ``sigint_ignored``: with SIGINT ignored, as a non-interactive shell starts an ``&`` job."""
     cmd = [sys.executable, "-m", "bess_dist_ctrl.bringup", "--mode", mode, "--case", case, "--bag", str(bag),
            *(extra or [])]
+    ignore = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint_ignored else None
     return subprocess.Popen(cmd, env=env or ros_env(), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=ignore)
 
 
 def read_bag(bag: Path) -> dict[str, list]:

@@ -5,9 +5,11 @@ Every test uses its own ROS_DOMAIN_ID and localhost-only discovery; bags go to t
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -218,14 +220,20 @@ def test_bringup_rejects_existing_bag(tmp_path):
     assert proc.returncode == 2 and "exists" in proc.stderr
 
 
-def test_ctrl_c_stops_every_process_and_leaves_a_readable_bag(cfg, tmp_path):
+@pytest.mark.parametrize(("sig", "sigint_ignored"), [(signal.SIGINT, False), (signal.SIGTERM, False),
+                                                     (signal.SIGINT, True)],
+                         ids=["ctrl_c", "sigterm", "ctrl_c_after_background_start"])
+def test_a_stop_signal_stops_every_process_and_leaves_a_readable_bag(cfg, tmp_path, sig, sigint_ignored):
+    """Ctrl-C, a supervisor's SIGTERM, and SIGINT to a bringup its shell started with SIGINT ignored (``&``)
+    all take the run down cleanly: exit 128 + the signal's number, every child gone, the bag readable."""
     bag = tmp_path / "interrupted"
-    proc = start_bringup(bag, "distributed", case="day")
+    proc = start_bringup(bag, "distributed", case="day", sigint_ignored=sigint_ignored)
     end = time.monotonic() + 60
     while not (bag / "metadata.yaml").exists() and not list(bag.glob("*.mcap")) and time.monotonic() < end:
         time.sleep(0.2)
-    time.sleep(10.0)  # well into the day case
-    proc.send_signal(2)
+    time.sleep(10.0 if sig == signal.SIGINT and not sigint_ignored else 5.0)  # well into the day case
+    children = child_pids(proc.pid)
+    proc.send_signal(sig)
     try:
         _, err = proc.communicate(timeout=60)
     except subprocess.TimeoutExpired:
@@ -233,13 +241,22 @@ def test_ctrl_c_stops_every_process_and_leaves_a_readable_bag(cfg, tmp_path):
         # and show what bringup was doing meanwhile
         _, err = proc.communicate(timeout=300)
         log = "\n".join(line for line in err.splitlines() if "periods/s" not in line)  # without the progress lines
-        pytest.fail(f"bringup took more than 60 s to stop after SIGINT (exit {proc.returncode}):\n{log[-4000:]}")
-    assert proc.returncode == 130, err[-3000:]
+        pytest.fail(f"bringup took more than 60 s to stop after {sig.name} (exit {proc.returncode}):\n{log[-4000:]}")
+    assert proc.returncode == 128 + sig, err[-3000:]
+    assert f"interrupted by {sig.name}" in err
+    assert len(children) >= 9, children  # recorder, plant, seven controllers
+    assert not [pid for pid in children if Path(f"/proc/{pid}").exists()], "a child outlived bringup"
     assert (bag / "metadata.yaml").is_file()
     msgs = read_bag(bag)
     summaries = [PeriodSummary.from_msg(m, "bag") for m in msgs["/grid/period_summary"]]
     assert msgs["/clock"] and summaries, "the interrupted run recorded nothing"
     assert len(summaries) < 1440
+
+
+def child_pids(pid: int) -> list[int]:
+    """The child processes of ``pid`` (Linux ``/proc``)."""
+    text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    return [int(c) for c in text.split()]
 
 
 def test_none_mode_runs_without_controllers(cfg, tmp_path):

@@ -14,7 +14,10 @@ lifecycle (deactivate, cleanup, shutdown, in reverse order of activation, as a l
 does; a shut-down node's process exits by itself), SIGINTs what is left (the recorder last, so the
 bag closes after the final messages; signals are the last resort for a managed node) and prints a
 one-line JSON summary on stdout.
-Ctrl-C does the same clean stop. The ROS environment (ROS_DOMAIN_ID, discovery range) is inherited;
+Ctrl-C (SIGINT) or a supervisor's SIGTERM does the same clean stop (exit 130 or 143), even when the
+shell started bringup with SIGINT ignored (a script's ``&``); a second signal during the stop is
+reported and ignored (the stop is bounded: STOP_TIMEOUT_S per process group, then SIGKILL).
+The ROS environment (ROS_DOMAIN_ID, discovery range) is inherited;
 the clock is remapped into the namespace (``/clock:=<ns>/clock``) so two feeders do not cross-talk.
 """
 
@@ -421,6 +424,42 @@ class Bringup:
         return codes
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class StopSignal(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived: bringup stops its run cleanly (a KeyboardInterrupt, so every ``finally``
+    on the way takes its processes down as Ctrl-C always did)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        """The shell's code for a process ended by this signal: 128 + its number."""
+        return 128 + self.signum
+
+
+def _on_stop_signal(signum: int, _frame: object) -> None:
+    """The first stop signal interrupts the run; those that come while it stops are reported, not obeyed."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, _on_signal_while_stopping)
+    raise StopSignal(signum)
+
+
+def _on_signal_while_stopping(signum: int, _frame: object) -> None:
+    print(f"bringup: {signal.Signals(signum).name} while stopping; the clean stop goes on (bounded by "
+          f"{timing.STOP_TIMEOUT_S:.0f} s per process group, then SIGKILL)", file=sys.stderr)
+
+
+def install_stop_signals() -> None:
+    """SIGINT and SIGTERM both stop the run cleanly, whatever the parent left them at (a non-interactive
+    shell starts ``&`` jobs with SIGINT ignored, and Python then installs no Ctrl-C handler)."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, _on_stop_signal)
+
+
 def gap_report(summaries: list[PeriodSummary]) -> dict[str, object]:
     """The periods whose summary has the gap to the centralised optimum, and the gap's mean, largest (p.u.) and
     sum over the summed optimum objective."""
@@ -526,12 +565,13 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(bag)
     Path(args.bag).parent.mkdir(parents=True, exist_ok=True)
     rclpy.init(args=["--ros-args"], signal_handler_options=SignalHandlerOptions.NO)
+    install_stop_signals()
     bringup = Bringup(args)
     try:
         summary = bringup.run()
-    except KeyboardInterrupt:
-        print("bringup: interrupted; processes stopped, bag closed", file=sys.stderr)
-        return 130
+    except StopSignal as err:
+        print(f"bringup: interrupted by {err.args[0]}; processes stopped, bag closed", file=sys.stderr)
+        return err.exit_code
     except BessError as err:
         print(f"bringup: {err}", file=sys.stderr)
         return 1
