@@ -5,7 +5,11 @@ processes' path that wraps, in every node, the zone callbacks, the round-machine
 (``Wire.encode``, ``ManagedNode.receive``: tag and decode) and ``Publisher.publish`` with a timer of the
 CPU time of the calling thread. Nothing of the package is changed; the wrappers cost about a microsecond a
 call. Prints one JSON object: per role (``plant``, ``controllers``) and call, the count, the CPU seconds
-and the microseconds per call, beside each process's CPU seconds and the run's wall time.
+and the microseconds per call, beside each process's CPU seconds and the run's wall time. An
+authenticated run also gives the tags' share of all the run's CPU, measured inside one run (so a host
+that is slower or faster that minute scales both sides): at least the keyed hashes (``auth._tag``),
+at most everything signing and verifying do, their encoding and decoding included, which an
+unauthenticated run does too (``authentication_share_of_cpu``).
 
     PYTHONPATH=. .venv/bin/python bench/profile_ros.py [--first-period 600] [--periods 240] [--no-authentication]
 """
@@ -29,6 +33,8 @@ WRAPPED = {
     "bess_dist_ctrl.ros.zone_node": [("ZoneControllerNode", ("_on_measurement", "_on_multipliers", "_tick"),
                                       "callback.")],
     "rclpy.publisher": [("Publisher", ("publish",), "")],
+    # the tags (authenticated runs): signing (hash and encode), verifying (decode and hash), the hash alone
+    "bess_msgs_py.auth": [("Authenticator", ("sign", "verify", "_tag"), "auth.")],
 }
 
 SITECUSTOMIZE = '''
@@ -84,6 +90,16 @@ def role(argv: list[str]) -> str | None:
     return None
 
 
+def authentication_share(totals: dict[str, dict[str, list[float]]], cpu_s: float) -> dict[str, float]:
+    """The tags' CPU over all the processes' CPU (``cpu_s``): at least the keyed hashes, at most all of signing
+    and verifying (their encode and decode included, which a run without tags does as well)."""
+    def summed(*labels: str) -> float:
+        return sum(calls[label][1] for calls in totals.values() for label in labels if label in calls)
+
+    return {"hashes": round(summed("auth._tag") / cpu_s, 4),
+            "sign_and_verify": round(summed("auth.sign", "auth.verify") / cpu_s, 4)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--first-period", type=int, default=600, help="first period of the day case (600 = 10:00)")
@@ -119,6 +135,8 @@ def main() -> int:
         "calls": {who: {label: {"count": int(n), "cpu_s": round(s, 3), "us_per_call": round(1e6 * s / n, 1)}
                         for label, (n, s) in sorted(calls.items())} for who, calls in sorted(totals.items())},
     }
+    if not args.no_authentication:
+        result["authentication_share_of_cpu"] = authentication_share(totals, sum(cpu.values()))
     print(json.dumps(result))
     return 0
 

@@ -60,6 +60,8 @@ class Authenticator:
     # changes, and the dims tuple of one layout is one object (the CDR plans and the message layouts cache it)
     _started: dict[tuple[str, str], tuple[cdr.Dims, object]] = field(default_factory=dict, compare=False,
                                                                       repr=False)
+    # topic -> (dims, receivers, number of values, tagged_frame, the receivers' header states) of its last packet
+    _signing: dict[str, tuple] = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def load(cls, directory: Path | str, node: str, run_id: str = "") -> Authenticator:
@@ -93,48 +95,70 @@ class Authenticator:
         if missing:
             raise ConfigError(where, "keystore", f"{self.node} has no key for its link(s) to {missing}")
 
-    def _tag(self, peer: str, topic: str, dims: cdr.Dims, values: np.ndarray) -> bytes:
-        """The 64 hex digits of the tag of ``values`` on ``topic`` with ``dims`` under the link to ``peer``: keyed
-        BLAKE2b with a 256-bit digest (RFC 7693's MAC mode, in Python's standard library) of the header and the
-        data, continued from the hash state of the header, made once per layout. Measured in the nodes,
-        HMAC-SHA256 through OpenSSL cost about twice as much per packet (docs/security.md)."""
+    def _state(self, peer: str, topic: str, dims: cdr.Dims) -> object:
+        """The keyed BLAKE2b state of the link to ``peer`` with this run's header of ``topic`` and ``dims`` absorbed,
+        made once per layout (a topic's layout rarely changes, and the dims tuple of one layout is one object)."""
         started = self._started.get((peer, topic))
         if started is None or started[0] is not dims:
             state = hashlib.blake2b(key=self.keys[peer], digest_size=32)
             state.update(_header(self.run_id, topic, dims))
             started = self._started[(peer, topic)] = (dims, state)
-        state = started[1].copy()
+        return started[1]
+
+    def _tag(self, peer: str, topic: str, dims: cdr.Dims, values: np.ndarray) -> bytes:
+        """The 64 hex digits of the tag of ``values`` on ``topic`` with ``dims`` under the link to ``peer``: keyed
+        BLAKE2b with a 256-bit digest (RFC 7693's MAC mode, in Python's standard library) of the header and the
+        data, continued from the hash state of the header (:meth:`_state`). Measured in the nodes, HMAC-SHA256
+        through OpenSSL cost about twice as much per packet (docs/security.md)."""
+        state = self._state(peer, topic, dims).copy()
         state.update(values)
         return state.hexdigest().encode()
 
     def sign(self, topic: str, dims: cdr.Dims, data: np.ndarray, receivers: list[str] | tuple[str, ...]) -> bytes:
-        """The CDR bytes of the message with one tag per receiver."""
+        """The CDR bytes of the message with one tag per receiver (:func:`cdr.encode_tagged`'s bytes, from the
+        frame and header states of the topic's last layout and receivers, kept per topic)."""
         values = np.ascontiguousarray(data, dtype="<f8")
-        return cdr.encode_tagged(dims, values, [(_tag_head(r, self.run_id), self._tag(r, topic, dims, values))
-                                                for r in receivers])
+        receivers = tuple(receivers)  # the same object if it is one (the nodes' Wire keeps tuples)
+        kept = self._signing.get(topic)
+        if kept is None or kept[0] is not dims or kept[1] != receivers or kept[2] != len(values):
+            heads = tuple(_tag_head(r, self.run_id) for r in receivers)
+            kept = self._signing[topic] = (dims, receivers, len(values),
+                                           cdr.tagged_frame(dims, heads, len(values)),
+                                           tuple(self._state(r, topic, dims) for r in receivers))
+        frame, states = kept[3], kept[4]
+        parts = [frame[0]]
+        for state, after in zip(states, frame[1:], strict=True):
+            tag = state.copy()
+            tag.update(values)
+            parts += (tag.hexdigest().encode(), after)
+        parts.append(values.tobytes())
+        return b"".join(parts)
 
     def verify(self, topic: str, raw: bytes, sender: str) -> cdr.ArrayView:
         """Raise :class:`MessageRejected` unless ``raw`` carries this node's tag from ``sender`` for this run;
         return the decoded data without the tags (the messages' ``from_msg`` take it, so a packet is decoded
         once)."""
         try:
-            view, tags = cdr.decode_tags(raw)
+            view, digits = cdr.decode_tag(raw, _tag_head(self.node, self.run_id))
+            if digits is None:  # no tag for this node and run: say which is missing
+                self._refuse_untagged(topic, cdr.decode_tags(raw)[1])
         except cdr.MalformedCdrError as err:
             raise MessageRejected(topic, f"not a serialised Float64MultiArray: {err}") from err
-        mine = _tag_head(self.node, "")  # "mac:<this node>:", then the run id and ":"
-        tag = next(((head, digits) for head, digits in tags if head.startswith(mine)), None)
-        if tag is None:
-            raise MessageRejected(topic, f"unauthenticated: no tag for {self.node}")
-        head, digits = tag
-        run_id = head[len(mine):-1]
-        if run_id != self.run_id:
-            raise MessageRejected(topic, f"from run {run_id}, not this run ({self.run_id}): replayed or stale")
         if sender not in self.keys:
             raise MessageRejected(topic, f"no key for the link {sender} -> {self.node}")
         # bytes against bytes: a corrupted tag may hold anything, compare_digest refuses non-ASCII str
         if not hmac.compare_digest(self._tag(sender, topic, view.dims, view.data), digits):
             raise MessageRejected(topic, f"tag does not verify: not from {sender}, or altered on the way")
         return view
+
+    def _refuse_untagged(self, topic: str, tags: tuple[cdr.Tag, ...]) -> None:
+        """The rejection of a packet without a tag for this node in this run: none for this node, or one of
+        another run (replayed from a bag, or stale)."""
+        mine = _tag_head(self.node, "")  # "mac:<this node>:", then the run id and ":"
+        head = next((h for h, _ in tags if h.startswith(mine)), None)
+        if head is None:
+            raise MessageRejected(topic, f"unauthenticated: no tag for {self.node}")
+        raise MessageRejected(topic, f"from run {head[len(mine):-1]}, not this run ({self.run_id}): replayed or stale")
 
 
 @lru_cache(maxsize=1024)

@@ -18,7 +18,7 @@ Layout (XCDR1, little endian, alignment relative to the byte after the 4-byte en
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -33,7 +33,8 @@ _U32X2 = struct.Struct("<II")
 _HEADER = len(CDR_LE_HEADER)
 
 
-__all__ = ["ArrayView", "Dims", "MalformedCdrError", "Tag", "decode", "decode_tags", "encode", "encode_tagged"]
+__all__ = ["ArrayView", "Dims", "MalformedCdrError", "Tag", "decode", "decode_tag", "decode_tags", "encode",
+           "encode_tagged", "tagged_frame"]
 
 
 Dims = tuple[tuple[str, int, int], ...]  # (label, size, stride) of each MultiArrayDimension
@@ -61,6 +62,10 @@ class _Plan:
     # from message to message: (dim index, label without them, start, end of those bytes in the prefix)
     tags: tuple[tuple[int, str, int, int], ...] = ()
     data_dims: Dims = ()  # the dims before trailing tags (one tuple per plan: decoders may test it by identity)
+    # the prefix's fixed pieces, (offset, bytes) between the tags' digits: a message of this layout has them all
+    segments: tuple[tuple[int, bytes], ...] = field(default=(), compare=False)
+    # label head of each trailing tag -> (start, end) of its digits (the first tag of a head, as decode_tags lists)
+    tag_at: dict[str, tuple[int, int]] = field(default_factory=dict, compare=False, hash=False)
 
 
 # message length -> the plans of the last few layouts of that length, newest first (a topic's layout
@@ -115,22 +120,57 @@ def _tag_parts(head: str) -> tuple[bytes, bytes]:
     return chunk[:start], chunk[start + TAG_VARIABLE:]
 
 
+@lru_cache(maxsize=256)
+def tagged_frame(dims: Dims, heads: tuple[str, ...], n_values: int) -> tuple[bytes, ...]:
+    """The fixed bytes of a message of ``dims`` (no tags among them) and ``n_values`` float64 values with one tag
+    dimension per label head appended: ``len(heads) + 1`` pieces, which the tags' 64 hex digits go between and
+    the values' bytes after (cached: a topic's layout and receivers rarely change)."""
+    if not heads:
+        raise ValueError("tagged_frame: expected at least one tag")
+    before, after = zip(*(_tag_parts(head) for head in heads), strict=True)
+    prefix = b"".join((CDR_LE_HEADER, _U32.pack(len(dims) + len(heads)), _dim_chunks(dims), before[0]))
+    middle = [a + b for a, b in zip(after[:-1], before[1:], strict=True)]
+    tail = after[-1] + _U32.pack(0)  # data_offset
+    size = len(prefix) + sum(len(m) for m in middle) + len(tail) + TAG_VARIABLE * len(heads) - _HEADER
+    tail += _U32.pack(n_values) + (b"\x00" * _pad(size + 4, 8) if n_values else b"")
+    return (prefix, *middle, tail)
+
+
 def encode_tagged(dims: Dims, values: np.ndarray, tags: tuple[Tag, ...] | list[Tag]) -> bytes:
     """:func:`encode` of ``dims`` (no tags among them) and float64 ``values`` with one tag dimension per
-    (label head, 64 hex digit bytes) appended: the tags' fixed bytes are cached per head."""
-    parts = [_dim_chunks(dims)]
-    for head, digits in tags:
-        before, after = _tag_parts(head)
-        parts += (before, digits, after)
-    return _assemble(len(dims) + len(tags), b"".join(parts), 0, values)
+    (label head, 64 hex digit bytes) appended (the fixed bytes from :func:`tagged_frame`)."""
+    if not tags:
+        return encode(dims, values)
+    frame = tagged_frame(dims, tuple(head for head, _ in tags), len(values))
+    parts = [frame[0]]
+    for (_, digits), after in zip(tags, frame[1:], strict=True):
+        parts += (digits, after)
+    parts.append(np.ascontiguousarray(values, dtype="<f8").tobytes())
+    return b"".join(parts)
+
+
+def _plan_of(raw: bytes) -> _Plan | None:
+    """The plan of an earlier message whose prefix ``raw`` repeats (outside the tags' digits), if any."""
+    for plan in _PLANS.get(len(raw), ()):
+        for pos, piece in plan.segments:
+            if not raw.startswith(piece, pos):
+                break
+        else:
+            return plan
+    return None
+
+
+def _trailing_tags(plan: _Plan | None) -> bool:
+    """Whether the plan's tags are all after its data dims (the layout every tagged message has)."""
+    return plan is not None and bool(plan.tags) and plan.tags[0][0] == len(plan.dims) - len(plan.tags)
 
 
 def decode_tags(raw: bytes | bytearray | memoryview) -> tuple[ArrayView, tuple[Tag, ...]]:
     """:func:`decode` with the trailing authentication tags split off: the view of the data dims only, and
     (label head, hex digit bytes) of each tag. MalformedCdrError if the bytes are not a Float64MultiArray."""
     raw = bytes(raw) if not isinstance(raw, bytes) else raw
-    plan = next((p for p in _PLANS.get(len(raw), ()) if _same_prefix(raw, p)), None)
-    if plan is not None and plan.tags and plan.tags[0][0] == len(plan.dims) - len(plan.tags):
+    plan = _plan_of(raw)
+    if _trailing_tags(plan):
         # the usual case: tags trailing, cut out of the bytes without decoding labels
         return (ArrayView(plan.data_dims, plan.data_offset,
                           np.frombuffer(raw, dtype="<f8", count=plan.n_data, offset=plan.data_pos)),
@@ -142,10 +182,24 @@ def decode_tags(raw: bytes | bytearray | memoryview) -> tuple[ArrayView, tuple[T
     return ArrayView(data_dims, view.data_offset, view.data), tags
 
 
+def decode_tag(raw: bytes | bytearray | memoryview, head: str) -> tuple[ArrayView, bytes | None]:
+    """:func:`decode_tags`, but of the tags only the digits of the first one with label head ``head`` (None if
+    the message has none): what a receiver checks, without listing the tags of the others."""
+    raw = bytes(raw) if not isinstance(raw, bytes) else raw
+    plan = _plan_of(raw)
+    if _trailing_tags(plan):
+        at = plan.tag_at.get(head)
+        return (ArrayView(plan.data_dims, plan.data_offset,
+                          np.frombuffer(raw, dtype="<f8", count=plan.n_data, offset=plan.data_pos)),
+                None if at is None else raw[at[0]:at[1]])
+    view, tags = decode_tags(raw)
+    return view, next((digits for h, digits in tags if h == head), None)
+
+
 def decode(raw: bytes | bytearray | memoryview) -> ArrayView:
     """Parse serialised Float64MultiArray bytes; raise :class:`MalformedCdrError` if they are not one."""
     raw = bytes(raw) if not isinstance(raw, bytes) else raw
-    plan = next((p for p in _PLANS.get(len(raw), ()) if _same_prefix(raw, p)), None)
+    plan = _plan_of(raw)
     if plan is not None:
         dims = plan.dims
         if plan.tags:
@@ -164,18 +218,6 @@ def without_tags(dims: Dims) -> Dims:
     while n and dims[n - 1][0].startswith(TAG_LABEL):
         n -= 1
     return dims if n == len(dims) else dims[:n]
-
-
-def _same_prefix(raw: bytes, plan: _Plan) -> bool:
-    """The bytes of ``raw`` before the data equal the plan's, outside the tags' variable bytes."""
-    if not plan.tags:
-        return raw.startswith(plan.prefix)
-    pos = 0
-    for _, _, start, end in plan.tags:
-        if raw[pos:start] != plan.prefix[pos:start]:
-            return False
-        pos = end
-    return raw[pos:len(plan.prefix)] == plan.prefix[pos:]
 
 
 def _parse(raw: bytes) -> ArrayView:
@@ -222,6 +264,15 @@ def _parse(raw: bytes) -> ArrayView:
         plans = _PLANS.setdefault(len(raw), [])
         all_dims = tuple(dims)
         first_tag = tags[0][0] if tags else len(all_dims)
-        plans.insert(0, _Plan(raw[:pos], all_dims, data_offset, pos, n_data, tuple(tags), all_dims[:first_tag]))
+        prefix, segments, start = raw[:pos], [], 0
+        for _, _, tag_start, tag_end in tags:  # the fixed pieces between the tags' digits
+            segments.append((start, prefix[start:tag_start]))
+            start = tag_end
+        segments.append((start, prefix[start:]))
+        tag_at: dict[str, tuple[int, int]] = {}
+        for _, head, tag_start, tag_end in tags:
+            tag_at.setdefault(head, (tag_start, tag_end))
+        plans.insert(0, _Plan(prefix, all_dims, data_offset, pos, n_data, tuple(tags), all_dims[:first_tag],
+                              tuple(segments), tag_at))
         del plans[_PLANS_PER_LENGTH:]
     return ArrayView(tuple(dims), data_offset, data)

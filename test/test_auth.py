@@ -88,6 +88,45 @@ def test_the_tag_is_keyed_blake2b_of_run_topic_layout_and_data_whatever_was_sign
             plant.verify(topics.multipliers(16), raw, "bess_ctrl_21")
 
 
+def test_signing_follows_a_change_of_receivers_or_layout_on_one_topic_byte_for_byte(keys):
+    """The signer keeps each topic's frame and header states; whatever changes from one packet to the next (the
+    receivers, their order, the layout, the number of values), the bytes are those of the plain encoder for the
+    same Float64MultiArray with the tags as trailing dims (rclpy reads them: they are its serialisation but for
+    padding bytes, which rclpy leaves as they were in its buffer), and every receiver verifies its own tag."""
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    directory, run_id = keys
+    zone = Authenticator.load(directory, "bess_ctrl_16")
+    peers = {n: Authenticator.load(directory, n) for n in ("bess_ctrl_10", "bess_ctrl_21", "grid_sim")}
+    topic = topics.multipliers(16)
+    small = Multipliers(2, 7, 3.5, [20, 21], [0.1, -0.2], [0.3, 0.0])
+    large = Multipliers(2, 8, 3.6, [20, 21, 22], [0.1, -0.2, 0.5], [0.3, 0.0, 0.25])
+    for message, receivers in ((small, ("bess_ctrl_10", "bess_ctrl_21")), (small, ["bess_ctrl_21"]),
+                               (small, ("bess_ctrl_21", "bess_ctrl_10")), (large, ("bess_ctrl_21", "bess_ctrl_10")),
+                               (large, ("bess_ctrl_10", "bess_ctrl_21", "grid_sim")), (small, ["bess_ctrl_10"])):
+        dims, data = message.dims_and_data()
+        raw = zone.sign(topic, dims, data, receivers)
+        labels = [label for label, _, _ in cdr.decode(raw).dims[len(dims):]]
+        assert [label.split(":")[1] for label in labels] == list(receivers)
+        assert raw == cdr.encode((*dims, *((label, 0, 0) for label in labels)), data)
+        msg = deserialize_message(raw, Float64MultiArray)
+        assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [*dims, *((label, 0, 0) for label in labels)]
+        assert list(msg.data) == data.tolist()
+        for receiver in receivers:
+            assert peers[receiver].verify(topic, raw, "bess_ctrl_16").dims == dims
+            digits = zone._tag(receiver, topic, dims, data.astype("<f8")).decode()
+            assert f"mac:{receiver}:{run_id}:{digits}" in labels
+    # raw calls: another layout with as many values, then the same dims with data of another length (a
+    # Float64MultiArray does not tie the two together; the bytes still carry what was given)
+    first = (("meta:period,iteration,stamp_s", 3, 3), ("a:pu", 2, 2), ("b:pu", 4, 4))
+    second = (("meta:period,iteration,stamp_s", 3, 3), ("a:pu", 4, 4), ("b:pu", 2, 2))
+    for dims, data in ((first, np.arange(9.0)), (second, np.arange(9.0)), (second, np.arange(5.0))):
+        raw = zone.sign(topic, dims, data, ["bess_ctrl_10"])
+        view = peers["bess_ctrl_10"].verify(topic, raw, "bess_ctrl_16")
+        assert view.dims == dims and view.data.tolist() == data.tolist()
+
+
 def test_forged_unsigned_wrongly_keyed_replayed_and_impersonating_packets_are_rejected(keys, cfg, tmp_path):
     directory, _ = keys
     plant = Authenticator.load(directory, "grid_sim")

@@ -237,10 +237,11 @@ class Wire:
     """A node's side of the wire: signs what it sends to its peers and verifies what it receives from
     them (:class:`bess_msgs_py.auth.Authenticator`), or, with ``authentication:=false``, neither."""
 
-    def __init__(self, node: Node, receivers: dict[str, list[str]], senders: dict[str, str]) -> None:
+    def __init__(self, node: Node, receivers: dict[str, list[str] | tuple[str, ...]], senders: dict[str, str]) -> None:
         """``receivers``: relative topic -> the nodes its packets are for; ``senders``: relative topic ->
         the node whose packets it carries. Topics in neither travel untagged."""
-        self.receivers, self.senders = receivers, senders
+        self.receivers = {topic: tuple(nodes) for topic, nodes in receivers.items()}
+        self.senders = senders
         self.auth: Authenticator | None = None
         if not flag_parameter(node, "authentication"):
             return
