@@ -112,6 +112,8 @@ def main() -> int:
     day, day_plain = done["day_distributed"][-1], done["day_distributed_no_auth"][-1]
     auth_s = [r["run_s"] for r in done["day_distributed"]]
     plain_s = [r["run_s"] for r in done["day_distributed_no_auth"]]
+    auth_cpu = [sum(r["cpu_s"].values()) for r in done["day_distributed"]]
+    plain_cpu = [sum(r["cpu_s"].values()) for r in done["day_distributed_no_auth"]]
     ref_day = run_day(cfg, "distributed", periods=args.periods)
     msgs = read_bag(out / f"day_distributed_{max(i for i, (n, _) in enumerate(order) if n == 'day_distributed')}")
     summaries = sorted((PeriodSummary.from_msg(m, "bag") for m in msgs["/grid/period_summary"]),
@@ -134,6 +136,11 @@ def main() -> int:
         "day_distributed_runs_s": auth_s, "day_without_authentication_runs_s": plain_s,
         "authentication_overhead": round(sum(auth_s) / sum(plain_s) - 1.0, 4),
         "authentication_overhead_per_pair": [round(a / b - 1.0, 4) for a, b in zip(auth_s, plain_s, strict=True)],
+        "authentication_overhead_median_pair": round(float(np.median(np.array(auth_s) / np.array(plain_s))) - 1.0, 4),
+        # the CPU of all processes, summed over the days of each kind (start-up included)
+        "authentication_cpu_overhead": round(sum(auth_cpu) / sum(plain_cpu) - 1.0, 4),
+        "authentication_cpu_overhead_per_pair": [round(a / b - 1.0, 4) for a, b in zip(auth_cpu, plain_cpu,
+                                                                                       strict=True)],
         # CPU seconds of every process over the whole run (start-up included), to see where a cost lands
         "day_cpu_s": cpu_by_role(day["cpu_s"]), "day_without_authentication_cpu_s": cpu_by_role(day_plain["cpu_s"]),
         **mac_cost_us(),
