@@ -42,3 +42,41 @@ def test_the_faults_did_happen(rows):
     assert kill["fallback_bess_periods"] > 0 and kill["rejoin_periods"] is not None  # it was dead, it came back
     assert drop["relay"]["dropped"] > 100 and drop["fallback_bess_periods"] == 0  # repeats, not fallback
     assert part["fallback_bess_periods"] >= 7 and part["rejoin_periods"] is not None  # all cut off, all back
+
+
+def test_a_scenario_stopped_by_sigterm_takes_its_processes_down(tmp_path):
+    """A scenario's process SIGTERMed mid-run (a supervisor, or a CI timeout) stops like bringup: exit 143, every
+    process it started (the relay, recorder, plant and controllers) gone; before, they outlived it."""
+    import os
+    import signal
+    import time
+    from pathlib import Path
+
+    log = tmp_path / "scenario.log"
+    with log.open("w") as out:  # a file, not a pipe: a process that outlives the scenario cannot block the test
+        proc = subprocess.Popen([sys.executable, "-m", "bess_dist_ctrl.ros.campaign", "delay_50ms", "--periods",
+                                 "200", "--work", str(tmp_path / "work")], cwd=ROOT, env=ros_env(), stdout=out,
+                                stderr=out)
+    children: list[int] = []
+    try:
+        end = time.monotonic() + 90
+        while not list(tmp_path.rglob("*.mcap")) and time.monotonic() < end and proc.poll() is None:
+            time.sleep(0.2)
+        time.sleep(5.0)  # into the stretch
+        children = [int(c) for c in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()]
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=90)
+        text = log.read_text()
+        assert proc.returncode == 143, text[-3000:]
+        assert "interrupted by SIGTERM" in text
+        assert len(children) >= 10, children  # relay, recorder, plant, seven controllers
+        assert not [pid for pid in children if Path(f"/proc/{pid}").exists()], "a process outlived the scenario"
+    finally:  # never leave a run behind, whatever failed
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid in children:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass

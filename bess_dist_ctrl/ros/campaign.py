@@ -50,7 +50,7 @@ from std_msgs.msg import Float64MultiArray
 
 from bess_dist_ctrl.analysis.bags import TYPESTORE, recover
 from bess_dist_ctrl.control.injections import Injector, forged_packets, stranger_packets
-from bess_dist_ctrl.ros.bringup import Bringup, Launch, parse_args
+from bess_dist_ctrl.ros.bringup import Bringup, Launch, StopSignal, install_stop_signals, parse_args
 from bess_msgs_py import topics
 from bess_msgs_py.errors import BessError, LaunchError
 from bess_msgs_py.messages import PeriodSummary
@@ -404,8 +404,12 @@ def main(argv: list[str] | None = None) -> int:
     run = ScenarioRun(cfg, args.scenario, scenarios()[args.scenario], args.periods, args.seed, Path(args.work),
                       args.controller_netns, args.link)
     rclpy.init(args=["--ros-args"], signal_handler_options=SignalHandlerOptions.NO)
+    install_stop_signals()  # SIGINT or SIGTERM: the run's processes taken down as bringup does
     try:
         row = run.run()
+    except StopSignal as err:
+        print(f"scenario {args.scenario}: interrupted by {err.args[0]}; processes stopped", file=sys.stderr)
+        return err.exit_code
     finally:
         rclpy.try_shutdown()
     print(json.dumps(row), flush=True)
