@@ -115,10 +115,13 @@ class Authenticator:
         return state.hexdigest().encode()
 
     def sign(self, topic: str, dims: cdr.Dims, data: np.ndarray, receivers: list[str] | tuple[str, ...]) -> bytes:
-        """The CDR bytes of the message with one tag per receiver (:func:`cdr.encode_tagged`'s bytes, from the
-        frame and header states of the topic's last layout and receivers, kept per topic)."""
+        """The CDR bytes of the message with one tag per receiver: each tag's 64 hex digits joined into the fixed
+        bytes of :func:`cdr.tagged_frame`, the data after them (the frame and the receivers' header states of the
+        topic's last layout and receivers kept per topic)."""
         values = np.ascontiguousarray(data, dtype="<f8")
         receivers = tuple(receivers)  # the same object if it is one (the nodes' Wire keeps tuples)
+        if not receivers:  # nobody to tag it for (a zone without neighbours): the plain message
+            return cdr.encode(dims, values)
         kept = self._signing.get(topic)
         if kept is None or kept[0] is not dims or kept[1] != receivers or kept[2] != len(values):
             heads = tuple(_tag_head(r, self.run_id) for r in receivers)

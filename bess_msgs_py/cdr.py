@@ -34,7 +34,7 @@ _HEADER = len(CDR_LE_HEADER)
 
 
 __all__ = ["ArrayView", "Dims", "MalformedCdrError", "Tag", "decode", "decode_tag", "decode_tags", "encode",
-           "encode_tagged", "tagged_frame"]
+           "tagged_frame"]
 
 
 Dims = tuple[tuple[str, int, int], ...]  # (label, size, stride) of each MultiArrayDimension
@@ -98,7 +98,7 @@ def encode(dims: Dims, data: np.ndarray, data_offset: int = 0) -> bytes:
     """Serialise a Float64MultiArray with ``dims`` = ((label, size, stride), ...) and float64 ``data``.
 
     The dims' bytes are cached (a topic's layout rarely changes); authentication tags, new in every
-    message, go through :func:`encode_tagged` instead."""
+    message, are joined into the fixed bytes of :func:`tagged_frame` instead (``Authenticator.sign``)."""
     return _assemble(len(dims), _dim_chunks(dims), data_offset, np.ascontiguousarray(data, dtype="<f8"))
 
 
@@ -134,19 +134,6 @@ def tagged_frame(dims: Dims, heads: tuple[str, ...], n_values: int) -> tuple[byt
     size = len(prefix) + sum(len(m) for m in middle) + len(tail) + TAG_VARIABLE * len(heads) - _HEADER
     tail += _U32.pack(n_values) + (b"\x00" * _pad(size + 4, 8) if n_values else b"")
     return (prefix, *middle, tail)
-
-
-def encode_tagged(dims: Dims, values: np.ndarray, tags: tuple[Tag, ...] | list[Tag]) -> bytes:
-    """:func:`encode` of ``dims`` (no tags among them) and float64 ``values`` with one tag dimension per
-    (label head, 64 hex digit bytes) appended (the fixed bytes from :func:`tagged_frame`)."""
-    if not tags:
-        return encode(dims, values)
-    frame = tagged_frame(dims, tuple(head for head, _ in tags), len(values))
-    parts = [frame[0]]
-    for (_, digits), after in zip(tags, frame[1:], strict=True):
-        parts += (digits, after)
-    parts.append(np.ascontiguousarray(values, dtype="<f8").tobytes())
-    return b"".join(parts)
 
 
 def _plan_of(raw: bytes) -> _Plan | None:

@@ -117,6 +117,8 @@ def test_signing_follows_a_change_of_receivers_or_layout_on_one_topic_byte_for_b
             assert peers[receiver].verify(topic, raw, "bess_ctrl_16").dims == dims
             digits = zone._tag(receiver, topic, dims, data.astype("<f8")).decode()
             assert f"mac:{receiver}:{run_id}:{digits}" in labels
+    # nobody to tag it for (a zone without neighbours): the plain bytes
+    assert zone.sign(topic, *small.dims_and_data(), ()) == small.to_cdr()
     # raw calls: another layout with as many values, then the same dims with data of another length (a
     # Float64MultiArray does not tie the two together; the bytes still carry what was given)
     first = (("meta:period,iteration,stamp_s", 3, 3), ("a:pu", 2, 2), ("b:pu", 4, 4))
@@ -148,10 +150,15 @@ def test_forged_unsigned_wrongly_keyed_replayed_and_impersonating_packets_are_re
     cases["other topic"] = _signed(zone25, topics.setpoint(27), sp, ["grid_sim"])  # moved to another topic
     reasons = {}
     for name, packet in cases.items():
-        with pytest.raises(MessageRejected) as err:
-            plant.verify(SETPOINT_25, packet, "bess_ctrl_25")
-        reasons[name] = err.value.reason
+        # twice: the second time the decoder knows the packet's layout (its plan), and takes the fast path
+        for attempt in (packet, bytes(packet)):
+            with pytest.raises(MessageRejected) as err:
+                plant.verify(SETPOINT_25, attempt, "bess_ctrl_25")
+            assert err.value.topic == SETPOINT_25
+            reasons.setdefault(name, err.value.reason)
+            assert err.value.reason == reasons[name], name
     assert "no tag" in reasons["unsigned"] and "from run" in reasons["replayed"]
+    assert reasons["replayed"].startswith(f"from run {Authenticator.load(earlier, 'bess_ctrl_25').run_id}, ")
     assert all("does not verify" in reasons[n] for n in ("altered", "wrongly keyed", "impersonating", "other topic"))
     # neighbour packets likewise: 10 cannot forge 21's multipliers to 16
     zone16 = Authenticator.load(directory, "bess_ctrl_16")
@@ -161,6 +168,14 @@ def test_forged_unsigned_wrongly_keyed_replayed_and_impersonating_packets_are_re
         zone16.verify(topics.multipliers(21), forged, "bess_ctrl_21")
     genuine = _signed(Authenticator.load(directory, "bess_ctrl_21"), topics.multipliers(21), mm, ["bess_ctrl_16"])
     zone16.verify(topics.multipliers(21), genuine, "bess_ctrl_21")
+    # a tag for this node and run, but from a node it has no link to: named as such
+    with pytest.raises(MessageRejected, match="no key for the link bess_ctrl_33 -> bess_ctrl_16") as err:
+        zone16.verify(topics.multipliers(21), genuine, "bess_ctrl_33")
+    assert err.value.topic == topics.multipliers(21)
+    # what a subscription may hand over besides bytes: the same packet as a bytearray or a memoryview
+    for view in (bytearray(genuine), memoryview(genuine)):
+        data = zone16.verify(topics.multipliers(21), view, "bess_ctrl_21").data
+        assert data.tolist() == mm.dims_and_data()[1].tolist()
 
 
 def test_a_key_file_others_can_read_or_a_missing_one_is_refused_naming_the_file(keys):

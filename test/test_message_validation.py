@@ -127,3 +127,8 @@ def test_layouts_of_several_sizes_alternating_are_each_checked():
         view = cdr.decode(raw)
         with pytest.raises(MessageRejected, match="wrong length"):
             ZoneMeasurement.from_msg(cdr.encode(view.dims, view.data[:-1]), TOPIC, NODES)
+        for byte in (0, 1):  # the encapsulation (CDR little endian) is checked on a known layout too
+            flipped = bytearray(raw)
+            flipped[byte] ^= 0x02
+            with pytest.raises(MessageRejected, match="not CDR little endian"):
+                ZoneMeasurement.from_msg(bytes(flipped), TOPIC, NODES)
