@@ -148,6 +148,7 @@ def test_forged_unsigned_wrongly_keyed_replayed_and_impersonating_packets_are_re
     # bess_ctrl_16 signs a setpoint for BESS 25 with its own link to the plant: it cannot pose as 25
     cases["impersonating"] = _signed(Authenticator.load(directory, "bess_ctrl_16"), SETPOINT_25, sp, ["grid_sim"])
     cases["other topic"] = _signed(zone25, topics.setpoint(27), sp, ["grid_sim"])  # moved to another topic
+    cases["truncated"] = _signed(zone25, SETPOINT_25, sp, ["grid_sim"])[:20]
     reasons = {}
     for name, packet in cases.items():
         # twice: the second time the decoder knows the packet's layout (its plan), and takes the fast path
@@ -158,6 +159,7 @@ def test_forged_unsigned_wrongly_keyed_replayed_and_impersonating_packets_are_re
             reasons.setdefault(name, err.value.reason)
             assert err.value.reason == reasons[name], name
     assert "no tag" in reasons["unsigned"] and "from run" in reasons["replayed"]
+    assert reasons["truncated"].startswith("not a serialised Float64MultiArray: ")
     assert reasons["replayed"].startswith(f"from run {Authenticator.load(earlier, 'bess_ctrl_25').run_id}, ")
     assert all("does not verify" in reasons[n] for n in ("altered", "wrongly keyed", "impersonating", "other topic"))
     # neighbour packets likewise: 10 cannot forge 21's multipliers to 16
@@ -179,18 +181,39 @@ def test_forged_unsigned_wrongly_keyed_replayed_and_impersonating_packets_are_re
 
 
 def test_a_key_file_others_can_read_or_a_missing_one_is_refused_naming_the_file(keys):
+    """Every bad key file is a ConfigError naming the file, the field and what was expected."""
+    import json
+
     directory, _ = keys
     path = keystore_file(directory, "grid_sim")
     os.chmod(path, 0o644)
     with pytest.raises(ConfigError) as err:
         Authenticator.load(directory, "grid_sim")
-    assert str(path) in str(err.value) and "readable by others" in str(err.value)
+    assert (err.value.file, err.value.field) == (str(path), "keystore")
+    assert "readable by others (mode 644); expected 600 (chmod 600)" in str(err.value)
+    os.chmod(path, 0o600)
     with pytest.raises(ConfigError) as err:
         Authenticator.load(directory, "bess_ctrl_99")
-    assert "bess_ctrl_99" in str(err.value)
+    assert (err.value.file, err.value.field) == (str(keystore_file(directory, "bess_ctrl_99")), "keystore")
+    assert "cannot read this node's key file" in str(err.value)
+    tree = json.loads(path.read_text())
+    bad = {"not JSON": ("{", "keystore", "expected {node, run_id, keys: {peer: hex}}"),
+           "no keys": (json.dumps({"node": "grid_sim", "run_id": "r"}), "keystore", "expected {node, run_id"),
+           "another node's": (json.dumps({**tree, "node": "bess_ctrl_9"}), "keystore.node",
+                              "expected the keys of grid_sim, got bess_ctrl_9"),
+           "a short key": (json.dumps({**tree, "keys": {"bess_ctrl_9": "ab" * 16}}), "keystore.keys",
+                           "expected 32-byte keys")}
+    for name, (text, field, expected) in bad.items():
+        path.write_text(text)
+        with pytest.raises(ConfigError) as err:
+            Authenticator.load(directory, "grid_sim")
+        assert (err.value.file, err.value.field) == (str(path), field), name
+        assert expected in str(err.value), name
     zone = Authenticator.load(directory, "bess_ctrl_9")
-    with pytest.raises(ConfigError, match="no key"):
-        zone.require(["bess_ctrl_33"], str(directory))
+    with pytest.raises(ConfigError, match=r"bess_ctrl_9 has no key for its link\(s\) to \['bess_ctrl_33'\]") as err:
+        zone.require(["bess_ctrl_33", "grid_sim"], str(directory))
+    assert (err.value.file, err.value.field) == (str(directory), "keystore")
+    zone.require(["grid_sim", "bess_ctrl_10"], str(directory))  # its own links: nothing missing
 
 
 def test_keys_cli_creates_a_keystore_and_refuses_to_overwrite(tmp_path):
