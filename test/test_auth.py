@@ -55,9 +55,17 @@ def test_a_genuine_tag_verifies_and_the_message_stays_a_standard_float64_multi_a
     assert Setpoint.from_msg(raw, SETPOINT_25) == sp  # the decoder leaves the tags out
     msg = deserialize_message(raw, Float64MultiArray)  # any ROS tool reads it
     assert msg.layout.dim[-1].label.startswith("mac:grid_sim:") and msg.layout.dim[-1].size == 0
-    # the CDR decoder's cache keeps each message's own tag
+    # the CDR decoder's cache keeps each message's own tag, a dimension of size and stride 0
     other = _signed(zone, SETPOINT_25, Setpoint(3, 5, 180.005, -0.2, 0.05, 1e-6, 2e-4), ["grid_sim"])
     assert cdr.decode(raw).dims[-1] != cdr.decode(other).dims[-1]
+    label, size, stride = cdr.decode(memoryview(other)).dims[-1]
+    assert label.startswith("mac:grid_sim:") and label != msg.layout.dim[-1].label and (size, stride) == (0, 0)
+    # a digit corrupted into a non-ASCII byte on a known layout: the plain decoder shows it replaced, the check refuses
+    broken = bytearray(other)
+    broken[broken.index(cdr.decode(other).dims[-1][0][-64:].encode())] = 0xE9
+    assert cdr.decode(bytes(broken)).dims[-1][0].endswith("\ufffd" + cdr.decode(other).dims[-1][0][-63:])
+    with pytest.raises(MessageRejected, match="does not verify"):
+        plant.verify(SETPOINT_25, bytes(broken), "bess_ctrl_25")
     plant.verify(SETPOINT_25, other, "bess_ctrl_25")
     plant.verify(SETPOINT_25, raw, "bess_ctrl_25")
 
