@@ -51,9 +51,9 @@ class ArrayView:
 
 @dataclass(frozen=True)
 class _Plan:
-    """What one layout's prefix parsed to: reused for every message that starts with the same bytes."""
+    """What one layout's prefix parsed to: reused for every message that starts with the same bytes (its
+    ``segments``, outside the tags' digits)."""
 
-    prefix: bytes
     dims: Dims
     data_offset: int
     data_pos: int
@@ -259,7 +259,7 @@ def _parse(raw: bytes) -> ArrayView:
         tag_at: dict[str, tuple[int, int]] = {}
         for _, head, tag_start, tag_end in tags:
             tag_at.setdefault(head, (tag_start, tag_end))
-        plans.insert(0, _Plan(prefix, all_dims, data_offset, pos, n_data, tuple(tags), all_dims[:first_tag],
-                              tuple(segments), tag_at))
+        plans.insert(0, _Plan(all_dims, data_offset, pos, n_data, tuple(tags), all_dims[:first_tag], tuple(segments),
+                              tag_at))
         del plans[_PLANS_PER_LENGTH:]
     return ArrayView(tuple(dims), data_offset, data)
