@@ -147,6 +147,11 @@ def _plan_of(raw: bytes) -> _Plan | None:
     return None
 
 
+def _view(plan: _Plan, raw: bytes, dims: Dims) -> ArrayView:
+    """The data of ``raw``, a message of the plan's layout, as a view with ``dims``."""
+    return ArrayView(dims, plan.data_offset, np.frombuffer(raw, dtype="<f8", count=plan.n_data, offset=plan.data_pos))
+
+
 def _trailing_tags(plan: _Plan | None) -> bool:
     """Whether the plan's tags are all after its data dims (the layout every tagged message has)."""
     return plan is not None and bool(plan.tags) and plan.tags[0][0] == len(plan.dims) - len(plan.tags)
@@ -159,9 +164,7 @@ def decode_tags(raw: bytes | bytearray | memoryview) -> tuple[ArrayView, tuple[T
     plan = _plan_of(raw)
     if _trailing_tags(plan):
         # the usual case: tags trailing, cut out of the bytes without decoding labels
-        return (ArrayView(plan.data_dims, plan.data_offset,
-                          np.frombuffer(raw, dtype="<f8", count=plan.n_data, offset=plan.data_pos)),
-                tuple((head, raw[start:end]) for _, head, start, end in plan.tags))
+        return (_view(plan, raw, plan.data_dims), tuple((head, raw[start:end]) for _, head, start, end in plan.tags))
     view = decode(raw)
     data_dims = without_tags(view.dims)
     tags = tuple((label[:-TAG_VARIABLE], label[-TAG_VARIABLE:].encode("utf-8"))
@@ -176,9 +179,7 @@ def decode_tag(raw: bytes | bytearray | memoryview, head: str) -> tuple[ArrayVie
     plan = _plan_of(raw)
     if _trailing_tags(plan):
         at = plan.tag_at.get(head)
-        return (ArrayView(plan.data_dims, plan.data_offset,
-                          np.frombuffer(raw, dtype="<f8", count=plan.n_data, offset=plan.data_pos)),
-                None if at is None else raw[at[0]:at[1]])
+        return _view(plan, raw, plan.data_dims), None if at is None else raw[at[0]:at[1]]
     view, tags = decode_tags(raw)
     return view, next((digits for h, digits in tags if h == head), None)
 
@@ -194,8 +195,7 @@ def decode(raw: bytes | bytearray | memoryview) -> ArrayView:
             for index, head, start, end in plan.tags:
                 dims[index] = (head + raw[start:end].decode("ascii", "replace"), 0, 0)
             dims = tuple(dims)
-        return ArrayView(dims, plan.data_offset,
-                         np.frombuffer(raw, dtype="<f8", count=plan.n_data, offset=plan.data_pos))
+        return _view(plan, raw, dims)
     return _parse(raw)
 
 
