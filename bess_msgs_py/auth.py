@@ -110,9 +110,7 @@ class Authenticator:
         BLAKE2b with a 256-bit digest (RFC 7693's MAC mode, in Python's standard library) of the header and the
         data, continued from the hash state of the header (:meth:`_state`). Measured in the nodes, HMAC-SHA256
         through OpenSSL cost about twice as much per packet (docs/security.md)."""
-        state = self._state(peer, topic, dims).copy()
-        state.update(values)
-        return state.hexdigest().encode()
+        return _continued(self._state(peer, topic, dims), values)
 
     def sign(self, topic: str, dims: cdr.Dims, data: np.ndarray, receivers: list[str] | tuple[str, ...]) -> bytes:
         """The CDR bytes of the message with one tag per receiver: each tag's 64 hex digits joined into the fixed
@@ -131,9 +129,7 @@ class Authenticator:
         frame, states = kept[3], kept[4]
         parts = [frame[0]]
         for state, after in zip(states, frame[1:], strict=True):
-            tag = state.copy()
-            tag.update(values)
-            parts += (tag.hexdigest().encode(), after)
+            parts += (_continued(state, values), after)
         parts.append(values.tobytes())
         return b"".join(parts)
 
@@ -162,6 +158,14 @@ class Authenticator:
         if head is None:
             raise MessageRejected(topic, f"unauthenticated: no tag for {self.node}")
         raise MessageRejected(topic, f"from run {head[len(mine):-1]}, not this run ({self.run_id}): replayed or stale")
+
+
+def _continued(state: object, values: np.ndarray) -> bytes:
+    """The 64 hex digits of a tag: a copy of the link's keyed header state (``Authenticator._state``) continued
+    with the packet's float64 data."""
+    tag = state.copy()  # type: ignore[attr-defined]
+    tag.update(values)
+    return tag.hexdigest().encode()
 
 
 @lru_cache(maxsize=1024)
