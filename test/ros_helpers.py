@@ -71,6 +71,16 @@ def start_bringup(bag: Path, mode: str, case: str = "static", env: dict[str, str
                             text=True, preexec_fn=ignore)
 
 
+def child_pids(pid: int) -> list[int]:
+    """The child processes of ``pid`` (Linux ``/proc``)."""
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def still_running(pids: list[int]) -> list[int]:
+    """Those of ``pids`` that still exist (Linux ``/proc``)."""
+    return [pid for pid in pids if Path(f"/proc/{pid}").exists()]
+
+
 def read_bag(bag: Path) -> dict[str, list]:
     """topic -> list of deserialised messages, in bag order."""
     out: dict[str, list] = defaultdict(list)

@@ -11,7 +11,7 @@ import subprocess
 import sys
 
 import pytest
-from ros_helpers import ROOT, ros_env
+from ros_helpers import ROOT, child_pids, ros_env, still_running
 
 SCENARIOS = ("controller_kill_restart", "drop_10pct", "partition_heal")
 PERIODS = 15
@@ -50,7 +50,6 @@ def test_a_scenario_stopped_by_sigterm_takes_its_processes_down(tmp_path):
     import os
     import signal
     import time
-    from pathlib import Path
 
     log = tmp_path / "scenario.log"
     with log.open("w") as out:  # a file, not a pipe: a process that outlives the scenario cannot block the test
@@ -63,14 +62,14 @@ def test_a_scenario_stopped_by_sigterm_takes_its_processes_down(tmp_path):
         while not list(tmp_path.rglob("*.mcap")) and time.monotonic() < end and proc.poll() is None:
             time.sleep(0.2)
         time.sleep(5.0)  # into the stretch
-        children = [int(c) for c in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()]
+        children = child_pids(proc.pid)
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=90)
         text = log.read_text()
         assert proc.returncode == 143, text[-3000:]
         assert "interrupted by SIGTERM" in text
         assert len(children) >= 10, children  # relay, recorder, plant, seven controllers
-        assert not [pid for pid in children if Path(f"/proc/{pid}").exists()], "a process outlived the scenario"
+        assert not still_running(children), "a process outlived the scenario"
     finally:  # never leave a run behind, whatever failed
         if proc.poll() is None:
             proc.kill()

@@ -9,11 +9,21 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_helpers import ROOT, Probe, read_bag, ros_env, run_bringup, start_bringup, stop_bringup, wait_active
+from ros_helpers import (
+    ROOT,
+    Probe,
+    child_pids,
+    read_bag,
+    ros_env,
+    run_bringup,
+    start_bringup,
+    still_running,
+    stop_bringup,
+    wait_active,
+)
 
 from bess_dist_ctrl.control.inprocess import run_day, run_static
 from bess_msgs_py.messages import PeriodSummary, Setpoint
@@ -245,18 +255,12 @@ def test_a_stop_signal_stops_every_process_and_leaves_a_readable_bag(cfg, tmp_pa
     assert proc.returncode == 128 + sig, err[-3000:]
     assert f"interrupted by {sig.name}" in err
     assert len(children) >= 9, children  # recorder, plant, seven controllers
-    assert not [pid for pid in children if Path(f"/proc/{pid}").exists()], "a child outlived bringup"
+    assert not still_running(children), "a child outlived bringup"
     assert (bag / "metadata.yaml").is_file()
     msgs = read_bag(bag)
     summaries = [PeriodSummary.from_msg(m, "bag") for m in msgs["/grid/period_summary"]]
     assert msgs["/clock"] and summaries, "the interrupted run recorded nothing"
     assert len(summaries) < 1440
-
-
-def child_pids(pid: int) -> list[int]:
-    """The child processes of ``pid`` (Linux ``/proc``)."""
-    text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
-    return [int(c) for c in text.split()]
 
 
 def test_none_mode_runs_without_controllers(cfg, tmp_path):
