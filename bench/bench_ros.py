@@ -7,7 +7,8 @@ distributed case after start-up (period 0 to the end, as the plant measured it),
 mean wall time of one dual-ascent iteration over DDS (plant -> 7 controllers -> multipliers ->
 setpoints -> plant) minus the in-process time of the same iteration (the DDS round-trip
 overhead), the same day with every controller in one process (``--container``), the floor of the
-bare message pattern (``floor.py``) and the 24-hour equivalence with ``run_day`` (max |setpoint
+bare message pattern (``floor.py``) in both layouts, each day against its floor plus the in-process maths,
+and the 24-hour equivalence with ``run_day`` (max |setpoint
 difference|).
 
     PYTHONPATH=. .venv/bin/python bench/bench_ros.py [--periods 1440] [--out bags/bench]
@@ -109,6 +110,7 @@ def main() -> int:
     container = run_bringup(out / "day_container", "distributed", case="day", env=env,
                             extra=["--periods", str(args.periods), "--container"], timeout_s=7200)
     floor_ms = floor_iteration_ms(env=env)
+    floor_container_ms = floor_iteration_ms(env=env, container=True)
     day, day_plain = done["day_distributed"][-1], done["day_distributed_no_auth"][-1]
     auth_s = [r["run_s"] for r in done["day_distributed"]]
     plain_s = [r["run_s"] for r in done["day_distributed_no_auth"]]
@@ -121,6 +123,13 @@ def main() -> int:
     p = np.array([s.p_applied_pu for s in summaries])
     q = np.array([s.q_applied_pu for s in summaries])
     its = np.array([s.iterations for s in summaries])
+    # a period of K iterations is K + 1 rounds (the last carries the figures that close it, docs/rounds.md): what
+    # the day costs if its nodes added nothing to the bare pattern's rounds (floor.py, this run) but the maths of
+    # the in-process day (all of it serial: in the container the zones share one thread, and the plant and the
+    # zones take turns within a round; one process per BESS can overlap its zones' maths on 2 cores)
+    day_rounds = day["iterations_total"] + day["periods"]
+    floor_plus_maths_s = {layout: day_rounds * ms / 1e3 + ref_day.seconds
+                          for layout, ms in (("distributed", floor_ms), ("container", floor_container_ms))}
     result = {
         "static_case_s": round(static_case_s, 3), "static_from_activation_s": static["run_s"],
         "static_startup_s": static["startup_s"],
@@ -149,6 +158,14 @@ def main() -> int:
         # the bare message pattern of one iteration (bench/floor.py), this run: what DDS alone costs
         "floor_iteration_ms": round(floor_ms, 3),
         "iteration_over_floor_plus_maths": round(per_iter_ros_ms / (floor_ms + per_iter_local_ms), 2),
+        # the same pattern with the seven zones as nodes of one process (bringup --container), and per layout the
+        # day at the floor plus the in-process maths, and the measured day over it (the same ratio, per round)
+        "floor_container_iteration_ms": round(floor_container_ms, 3),
+        "day_rounds": day_rounds,
+        "day_floor_plus_maths_s": round(floor_plus_maths_s["distributed"], 2),
+        "day_over_floor_plus_maths": round(sum(auth_s) / len(auth_s) / floor_plus_maths_s["distributed"], 2),
+        "day_container_floor_plus_maths_s": round(floor_plus_maths_s["container"], 2),
+        "day_container_over_floor_plus_maths": round(container["run_s"] / floor_plus_maths_s["container"], 2),
         "day_max_abs_p_diff_pu": float(np.max(np.abs(p - ref_day.p_pu))),
         "day_max_abs_q_diff_pu": float(np.max(np.abs(q - ref_day.q_pu))),
         "day_iterations_equal": bool(np.array_equal(its, ref_day.iterations)),

@@ -44,16 +44,35 @@ def key(raw: bytes) -> int:
     return int(cdr.decode(raw).data[1])
 
 
-def zone_main(bess: int, neighbours: list[int]) -> int:
-    """One zone: on measurement k send multipliers k; with every neighbour's multipliers k send setpoint k."""
+def zones_main(zones: list[tuple[int, list[int]]]) -> int:
+    """Zone nodes of one process on one executor (one node per ``(bess, neighbours)``): on measurement k send
+    multipliers k; with every neighbour's multipliers k send setpoint k."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.task import Future
-    from std_msgs.msg import Float64MultiArray
 
-    from grid_sim_node.ros.common import ROUND_QOS, _FastExecutor
+    from grid_sim_node.ros.common import _FastExecutor
 
     rclpy.init()
+    executor = _FastExecutor()
+    for bess, neighbours in zones:
+        executor.add_node(_zone_node(bess, neighbours))
+    never = Future()
+    try:
+        while rclpy.ok():  # as run_node spins the nodes (inside rclpy, a bounded wait at a time)
+            executor.spin_until_future_complete(never, timeout_sec=1.0)
+    except (KeyboardInterrupt, ExternalShutdownException):  # SIGINT/SIGTERM from the bench: just end
+        pass
+    return 0
+
+
+def _zone_node(bess: int, neighbours: list[int]) -> object:
+    """One zone's node: its publishers, subscriptions and the pattern's two rules."""
+    import rclpy
+    from std_msgs.msg import Float64MultiArray
+
+    from grid_sim_node.ros.common import ROUND_QOS
+
     node = rclpy.create_node(f"floor_zone_{bess}")
     mult = node.create_publisher(Float64MultiArray, f"floor/node_{bess}/multipliers", ROUND_QOS)
     setpoint = node.create_publisher(Float64MultiArray, f"floor/node_{bess}/setpoint", ROUND_QOS)
@@ -82,20 +101,14 @@ def zone_main(bess: int, neighbours: list[int]) -> int:
     for m in neighbours:
         node.create_subscription(Float64MultiArray, f"floor/node_{m}/multipliers",
                                  lambda raw, m=m: on_multipliers(raw, m), ROUND_QOS, raw=True)
-    executor = _FastExecutor()
-    executor.add_node(node)
-    never = Future()
-    try:
-        while rclpy.ok():  # as run_node spins the nodes (inside rclpy, a bounded wait at a time)
-            executor.spin_until_future_complete(never, timeout_sec=1.0)
-    except (KeyboardInterrupt, ExternalShutdownException):  # SIGINT/SIGTERM from the bench: just end
-        pass
-    return 0
+    return node
 
 
-def floor_iteration_ms(iterations: int = 3000, env: dict[str, str] | None = None, timeout_s: float = 60.0) -> float:
-    """Mean wall ms per iteration of the bare pattern, after 200 warm-up iterations (the zones in their own
-    processes, this process the plant)."""
+def floor_iteration_ms(iterations: int = 3000, env: dict[str, str] | None = None, timeout_s: float = 60.0,
+                       container: bool = False) -> float:
+    """Mean wall ms per iteration of the bare pattern, after 200 warm-up iterations (this process the plant; the
+    zones each in its own process, or with ``container`` all in one process on one executor, as
+    ``bringup --container`` runs the controllers)."""
     import rclpy
     from rclpy.task import Future
     from std_msgs.msg import Float64MultiArray
@@ -110,8 +123,8 @@ def floor_iteration_ms(iterations: int = 3000, env: dict[str, str] | None = None
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", FASTDDS_PROFILES_ENV)
                        if k in env})
     neighbours = {m.bess_node: [cfg.bess.nodes[z] for z in m.neighbour_zones] for m in models}
-    procs = [subprocess.Popen([sys.executable, __file__, "zone", str(b), *map(str, nbs)], env=env)
-             for b, nbs in neighbours.items()]
+    layouts = [list(neighbours.items())] if container else [[zone] for zone in neighbours.items()]
+    procs = [subprocess.Popen([sys.executable, __file__, "zones", json.dumps(zones)], env=env) for zones in layouts]
     rclpy.init()
     node = rclpy.create_node("floor_plant")
     try:
@@ -173,12 +186,14 @@ def floor_iteration_ms(iterations: int = 3000, env: dict[str, str] | None = None
 
 
 def main() -> int:
-    if len(sys.argv) > 1 and sys.argv[1] == "zone":
-        return zone_main(int(sys.argv[2]), [int(n) for n in sys.argv[3:]])
+    if len(sys.argv) > 1 and sys.argv[1] == "zones":  # a zone process: [[bess, [neighbours]], ...] as JSON
+        return zones_main([(int(b), [int(n) for n in nbs]) for b, nbs in json.loads(sys.argv[2])])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iterations", type=int, default=3000, help="timed iterations (after 200 warm-up ones)")
+    ap.add_argument("--container", action="store_true", help="every zone a node of one process (bringup --container)")
     args = ap.parse_args()
-    print(json.dumps({"floor_iteration_ms": round(floor_iteration_ms(args.iterations), 3)}))
+    key = "floor_container_iteration_ms" if args.container else "floor_iteration_ms"
+    print(json.dumps({key: round(floor_iteration_ms(args.iterations, container=args.container), 3)}))
     return 0
 
 
