@@ -25,6 +25,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
 from floor import floor_iteration_ms
@@ -35,14 +37,21 @@ from bess_msgs_py.messages import PeriodSummary
 from grid_sim_node.config import load_system
 
 
-def plant_case_seconds(bag: Path) -> float:
-    """Wall seconds from the start of period 0 to the end of the case, as the plant measured them
-    (its "case complete" diagnostic): the case after start-up, without discovery or its settle."""
-    for msg in read_bag(bag)["/diagnostics"]:
-        for status in msg.status:
-            if status.message == "case complete":
-                return float(next(kv.value for kv in status.values if kv.key == "seconds"))
-    raise RuntimeError(f"{bag}: no 'case complete' diagnostic from the plant")
+def plant_report(bag: Path) -> dict[str, float]:
+    """What the plant's diagnostics in ``bag`` say of the case: ``case_s``, the wall seconds from the start of
+    period 0 to the end of the case as the plant measured them ("case complete": the case after start-up,
+    without discovery or its settle), and ``resent_rounds``, the rounds whose opening it had to send again
+    (the last "period done": a message late by ``resend_after_s``, which costs a day that much wall time)."""
+    last: dict[str, dict[str, str]] = {}
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        for conn, _, raw in reader.messages(connections=[c for c in reader.connections if c.topic == "/diagnostics"]):
+            for status in reader.deserialize(raw, conn.msgtype).status:
+                if status.message in ("case complete", "period done"):
+                    last[status.message] = {kv.key: kv.value for kv in status.values}
+    if "case complete" not in last or "period done" not in last:
+        raise RuntimeError(f"{bag}: no 'case complete' or 'period done' diagnostic from the plant")
+    return {"case_s": float(last["case complete"]["seconds"]),
+            "resent_rounds": int(last["period done"]["resent_rounds"])}
 
 
 def mac_cost_us(n: int = 20000) -> dict[str, float]:
@@ -89,7 +98,7 @@ def main() -> int:
     env = ros_env()
 
     static = run_bringup(out / "static_distributed", "distributed", env=env, timeout_s=300)
-    static_case_s = plant_case_seconds(out / "static_distributed")
+    static_case_s = plant_report(out / "static_distributed")["case_s"]
     t0 = time.perf_counter()
     ref_static = run_static(cfg, "distributed", record=False)
     in_process_s = time.perf_counter() - t0
@@ -104,9 +113,11 @@ def main() -> int:
         runs = runs[::-1]
     order = [runs[(i + i // 2) % 2] for i in range(2 * max(args.pairs, 1))]  # A B B A A B B A ...
     done: dict[str, list[dict]] = {name: [] for name, _ in runs}
+    resent: dict[str, list[int]] = {name: [] for name, _ in runs}
     for i, (name, extra) in enumerate(order):
         done[name].append(run_bringup(out / f"{name}_{i}", "distributed", case="day", env=env,
                                       extra=["--periods", str(args.periods), *extra], timeout_s=7200))
+        resent[name].append(plant_report(out / f"{name}_{i}")["resent_rounds"])
     container = run_bringup(out / "day_container", "distributed", case="day", env=env,
                             extra=["--periods", str(args.periods), "--container"], timeout_s=7200)
     floor_ms = floor_iteration_ms(env=env)
@@ -140,9 +151,13 @@ def main() -> int:
         # every zone controller a node of one process (bringup --container), authenticated, same run
         "day_container_s": container["run_s"], "day_container_cpu_s": cpu_by_role(container["cpu_s"]),
         "day_container_over_in_process": round(container["run_s"] / ref_day.seconds, 2),
+        "day_container_resent_rounds": plant_report(out / "day_container")["resent_rounds"],
         "day_without_authentication_s": round(sum(plain_s) / len(plain_s), 3),
         "day_order": [name for name, _ in order],
         "day_distributed_runs_s": auth_s, "day_without_authentication_runs_s": plain_s,
+        # rounds the plant had to open again in each of those days (a loss-free run should have none)
+        "day_distributed_resent_rounds": resent["day_distributed"],
+        "day_without_authentication_resent_rounds": resent["day_distributed_no_auth"],
         "authentication_overhead": round(sum(auth_s) / sum(plain_s) - 1.0, 4),
         "authentication_overhead_per_pair": [round(a / b - 1.0, 4) for a, b in zip(auth_s, plain_s, strict=True)],
         "authentication_overhead_median_pair": round(float(np.median(np.array(auth_s) / np.array(plain_s))) - 1.0, 4),
