@@ -29,7 +29,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
-from floor import floor_iteration_ms
+from floor import floor_iteration_ms, floor_key
 from ros_helpers import read_bag, ros_env, run_bringup
 
 from bess_dist_ctrl.control.inprocess import run_day, run_static
@@ -120,8 +120,10 @@ def main() -> int:
         resent[name].append(plant_report(out / f"{name}_{i}")["resent_rounds"])
     container = run_bringup(out / "day_container", "distributed", case="day", env=env,
                             extra=["--periods", str(args.periods), "--container"], timeout_s=7200)
-    floor_ms = floor_iteration_ms(env=env)
-    floor_container_ms = floor_iteration_ms(env=env, container=True)
+    # the bare pattern in both layouts, without and with a process subscribed to every topic as the recorder is
+    floors = {floor_key(c, r): floor_iteration_ms(env=env, container=c, recorder=r)
+              for c in (False, True) for r in (False, True)}
+    floor_ms = floors[floor_key(False, False)]
     day, day_plain = done["day_distributed"][-1], done["day_distributed_no_auth"][-1]
     auth_s = [r["run_s"] for r in done["day_distributed"]]
     plain_s = [r["run_s"] for r in done["day_distributed_no_auth"]]
@@ -135,12 +137,13 @@ def main() -> int:
     q = np.array([s.q_applied_pu for s in summaries])
     its = np.array([s.iterations for s in summaries])
     # a period of K iterations is K + 1 rounds (the last carries the figures that close it, docs/rounds.md): what
-    # the day costs if its nodes added nothing to the bare pattern's rounds (floor.py, this run) but the maths of
-    # the in-process day (all of it serial: in the container the zones share one thread, and the plant and the
-    # zones take turns within a round; one process per BESS can overlap its zones' maths on 2 cores)
+    # the day costs if its nodes added nothing to the bare pattern's rounds (floor.py, this run; recorded, as every
+    # run is) but the maths of the in-process day (all of it serial: in the container the zones share one thread,
+    # and the plant and the zones take turns within a round; one process per BESS can overlap its zones' maths on
+    # 2 cores, so for that layout it is no bound)
     day_rounds = day["iterations_total"] + day["periods"]
-    floor_plus_maths_s = {layout: day_rounds * ms / 1e3 + ref_day.seconds
-                          for layout, ms in (("distributed", floor_ms), ("container", floor_container_ms))}
+    floor_plus_maths_s = {layout: day_rounds * floors[floor_key(container, True)] / 1e3 + ref_day.seconds
+                          for layout, container in (("distributed", False), ("container", True))}
     result = {
         "static_case_s": round(static_case_s, 3), "static_from_activation_s": static["run_s"],
         "static_startup_s": static["startup_s"],
@@ -173,14 +176,14 @@ def main() -> int:
         # the bare message pattern of one iteration (bench/floor.py), this run: what DDS alone costs
         "floor_iteration_ms": round(floor_ms, 3),
         "iteration_over_floor_plus_maths": round(per_iter_ros_ms / (floor_ms + per_iter_local_ms), 2),
-        # the same pattern with the seven zones as nodes of one process (bringup --container), and per layout the
-        # day at the floor plus the in-process maths, and the measured day over it (the same ratio, per round)
-        "floor_container_iteration_ms": round(floor_container_ms, 3),
+        # the same pattern with the seven zones as nodes of one process (bringup --container), each layout also
+        # recorded; per layout the day at the recorded floor plus the in-process maths, and the measured day over it
+        **{k: round(v, 3) for k, v in floors.items() if k != floor_key(False, False)},
         "day_rounds": day_rounds,
-        "day_floor_plus_maths_s": round(floor_plus_maths_s["distributed"], 2),
-        "day_over_floor_plus_maths": round(sum(auth_s) / len(auth_s) / floor_plus_maths_s["distributed"], 2),
-        "day_container_floor_plus_maths_s": round(floor_plus_maths_s["container"], 2),
-        "day_container_over_floor_plus_maths": round(container["run_s"] / floor_plus_maths_s["container"], 2),
+        "day_recorded_floor_plus_maths_s": round(floor_plus_maths_s["distributed"], 2),
+        "day_over_recorded_floor_plus_maths": round(sum(auth_s) / len(auth_s) / floor_plus_maths_s["distributed"], 2),
+        "day_container_recorded_floor_plus_maths_s": round(floor_plus_maths_s["container"], 2),
+        "day_container_over_recorded_floor_plus_maths": round(container["run_s"] / floor_plus_maths_s["container"], 2),
         "day_max_abs_p_diff_pu": float(np.max(np.abs(p - ref_day.p_pu))),
         "day_max_abs_q_diff_pu": float(np.max(np.abs(q - ref_day.q_pu))),
         "day_iterations_equal": bool(np.array_equal(its, ref_day.iterations)),

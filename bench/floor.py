@@ -5,9 +5,10 @@ A plant and one process per BESS exchange exactly the messages of an iteration o
 and, once it has theirs, its setpoint to the plant; the plant waits for every setpoint), as raw
 ``Float64MultiArray`` bytes of about 300 bytes keyed by the iteration, over the same QoS, Fast DDS
 profile and executor as the nodes; no decoding, no maths, no authentication, no recorder. Used by
-``bench_ros.py`` (``floor_iteration_ms``), or alone:
+``bench_ros.py`` (``floor_iteration_ms``; ``--container``: the zones as nodes of one process, ``--recorder``:
+one more process subscribed to every topic, as the run's recorder), or alone:
 
-    PYTHONPATH=. .venv/bin/python bench/floor.py [--iterations 3000]
+    PYTHONPATH=. .venv/bin/python bench/floor.py [--iterations 3000] [--container] [--recorder]
 """
 
 from __future__ import annotations
@@ -66,6 +67,34 @@ def zones_main(zones: list[tuple[int, list[int]]]) -> int:
     return 0
 
 
+def recorder_main(topics: list[str]) -> int:
+    """A recorder of the pattern: every topic subscribed as the run's recorder subscribes (raw bytes, its QoS, at
+    its nice), each message kept in memory (no bag is written)."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.task import Future
+    from std_msgs.msg import Float64MultiArray
+
+    from bess_dist_ctrl.ros.bringup import RECORDER_NICE
+    from grid_sim_node.ros.common import RECORD_QOS, _FastExecutor
+
+    os.nice(RECORDER_NICE)  # before rclpy starts its threads, which inherit it
+    rclpy.init()
+    node = rclpy.create_node("floor_recorder")
+    kept: list[bytes] = []
+    for topic in topics:
+        node.create_subscription(Float64MultiArray, topic, kept.append, RECORD_QOS, raw=True)
+    executor = _FastExecutor()
+    executor.add_node(node)
+    never = Future()
+    try:
+        while rclpy.ok():
+            executor.spin_until_future_complete(never, timeout_sec=1.0)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    return 0
+
+
 def _zone_node(bess: int, neighbours: list[int]) -> object:
     """One zone's node: its publishers, subscriptions and the pattern's two rules."""
     import rclpy
@@ -105,10 +134,11 @@ def _zone_node(bess: int, neighbours: list[int]) -> object:
 
 
 def floor_iteration_ms(iterations: int = 3000, env: dict[str, str] | None = None, timeout_s: float = 60.0,
-                       container: bool = False) -> float:
+                       container: bool = False, recorder: bool = False) -> float:
     """Mean wall ms per iteration of the bare pattern, after 200 warm-up iterations (this process the plant; the
     zones each in its own process, or with ``container`` all in one process on one executor, as
-    ``bringup --container`` runs the controllers)."""
+    ``bringup --container`` runs the controllers; with ``recorder`` one more process subscribed to every topic of
+    the pattern, as the run's recorder is)."""
     import rclpy
     from rclpy.task import Future
     from std_msgs.msg import Float64MultiArray
@@ -125,6 +155,11 @@ def floor_iteration_ms(iterations: int = 3000, env: dict[str, str] | None = None
     neighbours = {m.bess_node: [cfg.bess.nodes[z] for z in m.neighbour_zones] for m in models}
     layouts = [list(neighbours.items())] if container else [[zone] for zone in neighbours.items()]
     procs = [subprocess.Popen([sys.executable, __file__, "zones", json.dumps(zones)], env=env) for zones in layouts]
+    recorded = 1 if recorder else 0  # readers of every topic besides the pattern's own
+    if recorder:
+        topics = [f"floor/{kind}" for b in neighbours
+                  for kind in (f"zone_{b}/measurement", f"node_{b}/multipliers", f"node_{b}/setpoint")]
+        procs.append(subprocess.Popen([sys.executable, __file__, "recorder", *topics], env=env))
     rclpy.init()
     node = rclpy.create_node("floor_plant")
     try:
@@ -161,9 +196,10 @@ def floor_iteration_ms(iterations: int = 3000, env: dict[str, str] | None = None
         end = time.monotonic() + timeout_s
         # every zone's publishers and subscriptions matched (multipliers: by its neighbours)
         while time.monotonic() < end and not (
-                all(p.get_subscription_count() >= 1 for p in pubs.values())
+                all(p.get_subscription_count() >= 1 + recorded for p in pubs.values())
                 and all(node.count_publishers(f"/floor/node_{m.bess_node}/setpoint") >= 1 for m in models)
-                and all(node.count_subscribers(f"/floor/node_{b}/multipliers") >= len(nbs)
+                and all(node.count_subscribers(f"/floor/node_{m.bess_node}/setpoint") >= 1 + recorded for m in models)
+                and all(node.count_subscribers(f"/floor/node_{b}/multipliers") >= len(nbs) + recorded
                         for b, nbs in neighbours.items())):
             time.sleep(0.05)
         time.sleep(1.0)  # discovery settles
@@ -185,15 +221,23 @@ def floor_iteration_ms(iterations: int = 3000, env: dict[str, str] | None = None
                 p.wait()
 
 
+def floor_key(container: bool, recorder: bool) -> str:
+    """The JSON key of a floor (``floor_iteration_ms``, ``floor_container_recorded_iteration_ms``, ...)."""
+    return "floor" + ("_container" if container else "") + ("_recorded" if recorder else "") + "_iteration_ms"
+
+
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "zones":  # a zone process: [[bess, [neighbours]], ...] as JSON
         return zones_main([(int(b), [int(n) for n in nbs]) for b, nbs in json.loads(sys.argv[2])])
+    if len(sys.argv) > 1 and sys.argv[1] == "recorder":  # the recorder process: the topics to subscribe
+        return recorder_main(sys.argv[2:])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iterations", type=int, default=3000, help="timed iterations (after 200 warm-up ones)")
     ap.add_argument("--container", action="store_true", help="every zone a node of one process (bringup --container)")
+    ap.add_argument("--recorder", action="store_true", help="one more process subscribed to every topic (a recorder)")
     args = ap.parse_args()
-    key = "floor_container_iteration_ms" if args.container else "floor_iteration_ms"
-    print(json.dumps({key: round(floor_iteration_ms(args.iterations, container=args.container), 3)}))
+    ms = floor_iteration_ms(args.iterations, container=args.container, recorder=args.recorder)
+    print(json.dumps({floor_key(args.container, args.recorder): round(ms, 3)}))
     return 0
 
 
