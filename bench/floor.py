@@ -193,14 +193,19 @@ def floor_iteration_ms(iterations: int = 3000, env: dict[str, str] | None = None
                                      lambda raw, b=m.bess_node: on_setpoint(raw, b), ROUND_QOS, raw=True)
         executor = _FastExecutor()
         executor.add_node(node)
+
+        def matched() -> bool:  # every zone's publishers and subscriptions and a recorder's
+            return (all(p.get_subscription_count() >= 1 + recorded for p in pubs.values())
+                    and all(node.count_publishers(f"/floor/node_{m.bess_node}/setpoint") >= 1 for m in models)
+                    and all(node.count_subscribers(f"/floor/node_{m.bess_node}/setpoint") >= 1 + recorded
+                            for m in models)
+                    and all(node.count_subscribers(f"/floor/node_{b}/multipliers") >= len(nbs) + recorded
+                            for b, nbs in neighbours.items()))
+
         end = time.monotonic() + timeout_s
-        # every zone's publishers and subscriptions matched (multipliers: by its neighbours)
-        while time.monotonic() < end and not (
-                all(p.get_subscription_count() >= 1 + recorded for p in pubs.values())
-                and all(node.count_publishers(f"/floor/node_{m.bess_node}/setpoint") >= 1 for m in models)
-                and all(node.count_subscribers(f"/floor/node_{m.bess_node}/setpoint") >= 1 + recorded for m in models)
-                and all(node.count_subscribers(f"/floor/node_{b}/multipliers") >= len(nbs) + recorded
-                        for b, nbs in neighbours.items())):
+        while not matched():
+            if time.monotonic() > end:
+                raise RuntimeError(f"floor: publishers and subscriptions of the pattern not matched in {timeout_s} s")
             time.sleep(0.05)
         time.sleep(1.0)  # discovery settles
         send(0)
