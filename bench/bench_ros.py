@@ -1,15 +1,14 @@
 """Benchmark of the ROS 2 system as real processes (localhost, its own ROS_DOMAIN_ID).
 
 Prints: the MAC cost per message and the 24-hour run with and without authentication (``--pairs`` of
-each, in ABBA order; the day figures are means, the overhead that of the summed times), the static
-distributed case after start-up (period 0 to the end, as the plant measured it), the
-24-hour distributed run time, the
-mean wall time of one dual-ascent iteration over DDS (plant -> 7 controllers -> multipliers ->
-setpoints -> plant) minus the in-process time of the same iteration (the DDS round-trip
-overhead), the same day with every controller in one process (``--container``), the floor of the
-bare message pattern (``floor.py``) in both layouts, each day against its floor plus the in-process maths,
-and the 24-hour equivalence with ``run_day`` (max |setpoint
-difference|).
+each, in ABBA order; the day figures are means, the overhead that of the summed times; per day the
+rounds the plant had to open again), the static distributed case after start-up (period 0 to the
+end, as the plant measured it), the 24-hour distributed run time, the mean wall time of one
+dual-ascent iteration over DDS (plant -> 7 controllers -> multipliers -> setpoints -> plant) minus
+the in-process time of the same iteration (the DDS round-trip overhead), the same day with every
+controller in one process (``--container``), the floor of the bare message pattern (``floor.py``)
+in both layouts, with and without a recorder, each day against its recorded floor plus the
+in-process maths, and the 24-hour equivalence with ``run_day`` (max |setpoint difference|).
 
     PYTHONPATH=. .venv/bin/python bench/bench_ros.py [--periods 1440] [--out bags/bench]
 """

@@ -49,15 +49,22 @@ def zones_main(zones: list[tuple[int, list[int]]]) -> int:
     """Zone nodes of one process on one executor (one node per ``(bess, neighbours)``): on measurement k send
     multipliers k; with every neighbour's multipliers k send setpoint k."""
     import rclpy
+
+    rclpy.init()
+    return _spin([_zone_node(bess, neighbours) for bess, neighbours in zones])
+
+
+def _spin(nodes: list[object]) -> int:
+    """Spin ``nodes`` on one executor until the bench ends this process (SIGINT or SIGTERM)."""
+    import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.task import Future
 
     from grid_sim_node.ros.common import _FastExecutor
 
-    rclpy.init()
     executor = _FastExecutor()
-    for bess, neighbours in zones:
-        executor.add_node(_zone_node(bess, neighbours))
+    for node in nodes:
+        executor.add_node(node)
     never = Future()
     try:
         while rclpy.ok():  # as run_node spins the nodes (inside rclpy, a bounded wait at a time)
@@ -71,12 +78,10 @@ def recorder_main(topics: list[str]) -> int:
     """A recorder of the pattern: every topic subscribed as the run's recorder subscribes (raw bytes, its QoS, at
     its nice), each message kept in memory (no bag is written)."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.task import Future
     from std_msgs.msg import Float64MultiArray
 
     from bess_dist_ctrl.ros.bringup import RECORDER_NICE
-    from grid_sim_node.ros.common import RECORD_QOS, _FastExecutor
+    from grid_sim_node.ros.common import RECORD_QOS
 
     os.nice(RECORDER_NICE)  # before rclpy starts its threads, which inherit it
     rclpy.init()
@@ -84,15 +89,7 @@ def recorder_main(topics: list[str]) -> int:
     kept: list[bytes] = []
     for topic in topics:
         node.create_subscription(Float64MultiArray, topic, kept.append, RECORD_QOS, raw=True)
-    executor = _FastExecutor()
-    executor.add_node(node)
-    never = Future()
-    try:
-        while rclpy.ok():
-            executor.spin_until_future_complete(never, timeout_sec=1.0)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    return 0
+    return _spin([node])
 
 
 def _zone_node(bess: int, neighbours: list[int]) -> object:
