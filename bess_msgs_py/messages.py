@@ -240,7 +240,7 @@ class Multipliers(_Labelled):
 
     def packet(self) -> tuple[list[int], np.ndarray]:
         """The (boundary node numbers, values (2, nb)) packet ``ZoneAgent.remote_from_packets`` reads."""
-        return self.boundary_nodes, np.vstack([self.nu_effective, self.rho])
+        return self.boundary_nodes, np.array((self.nu_effective, self.rho))
 
 
 @dataclass(frozen=True)

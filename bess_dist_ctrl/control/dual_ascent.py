@@ -33,6 +33,15 @@ from grid_sim_node.config import SystemConfig
 from grid_sim_node.numbering import node_number
 from grid_sim_node.zones import ZoneModel
 
+_MAX = np.maximum.reduce  # the ufunc's reduction: np.max's result without its Python wrapper (called per iteration)
+
+
+def _clip(values: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """``values`` into ``[lower, upper]`` (a NaN stays NaN), as ``np.clip`` but without its Python wrapper."""
+    out = np.maximum(values, lower)
+    return np.minimum(out, upper, out=out)
+
+
 PAPER_EXACT = "paper_exact"
 ACCELERATED = "accelerated"
 STEP_RULES = (PAPER_EXACT, ACCELERATED)
@@ -268,7 +277,7 @@ class ZoneAgent:
         """(2, nb): ``nu - dT kappa`` and ``rho`` at the zone's boundary nodes (the neighbour packet)."""
         nu_eff, rho = self._effective()
         b = self.model.boundary_local
-        return np.vstack([nu_eff[b], rho[b]])
+        return np.array((nu_eff[b], rho[b]))
 
     def _effective(self) -> tuple[np.ndarray, np.ndarray]:
         assert self.period is not None, "begin_period() first"
@@ -299,7 +308,7 @@ class ZoneAgent:
             grad = self._grad
             grad[:2 * nz] = 0.0  # the voltages are the plant's to measure: no step on theta here
             self._bound_gradient(p, q, grad)
-            self.y = Multipliers(np.clip(self.y.data + self._step(grad), self._lower_bound, self._upper_bound), nz)
+            self.y = Multipliers(_clip(self.y.data + self._step(grad), self._lower_bound, self._upper_bound), nz)
             p, q = self._minimiser()
         p_sp, q_sp = self.limit(p[self.model.bess_local], q[self.model.bess_local])
         self._iterate = ZoneIterate(p, q, p_sp, q_sp)
@@ -367,25 +376,25 @@ class ZoneAgent:
         grad[nz:2 * nz] = data.v_lower - v
         self._bound_gradient(it.p_pu, it.q_pu, grad)
         y = self.y.data
-        y_new = np.clip(y + self._step(grad), self._lower_bound, self._upper_bound)
+        y_new = _clip(y + self._step(grad), self._lower_bound, self._upper_bound)
         if self.rule.mode == ACCELERATED:
             if (y_new - y) @ (y_new - self._y_prev) < 0.0:  # adaptive restart (O'Donoghue-Candes)
                 self._t = 1.0
-            t_next = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * self._t**2))
-            y_next = np.clip(y_new + (self._t - 1.0) / t_next * (y_new - self._y_prev), self._lower_bound,
+            t_next = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * self._t**2))
+            y_next = _clip(y_new + (self._t - 1.0) / t_next * (y_new - self._y_prev), self._lower_bound,
                              self._upper_bound)
             self._t = t_next
         else:
             y_next = y_new
         self._y_prev = y_new
         self.y = Multipliers(y_next, nz)
-        dv = np.inf if self._v_prev is None else float(np.max(np.abs(v - self._v_prev)))
+        dv = np.inf if self._v_prev is None else float(_MAX(np.abs(v - self._v_prev)))
         self._v_prev = v
         free = self._free
         terms = (
-            float(np.max(np.abs(it.p_pu[free]), initial=0.0)),
-            float(np.max(np.abs(it.q_pu[free]), initial=0.0)),
-            float(np.max(grad[:2 * nz])),
+            float(_MAX(np.abs(it.p_pu[free]), initial=0.0)),
+            float(_MAX(np.abs(it.q_pu[free]), initial=0.0)),
+            float(_MAX(grad[:2 * nz])),
             abs(it.p_pu[b]) - data.p_max,
             abs(it.q_pu[b]) - data.q_max,
             grad[6 * nz] / data.period_h,
