@@ -101,8 +101,23 @@ def node_command(module: str, name: str, namespace: str, params: dict[str, objec
     if namespace:
         cmd += ["-r", f"__ns:={namespace}", "-r", f"/clock:={namespace}/clock"]
     for key, value in params.items():
-        cmd += ["-p", f"{key}:={value}"]
+        cmd += ["-p", f"{key}:={param_text(value)}"]
     return cmd
+
+
+def param_text(value: object) -> str:
+    """``value`` as the text of ``-p name:=value``. The node's parser reads that text as YAML and types a plain
+    scalar by its look, so a string that reads as a number (a run id of decimal digits, or digits around an
+    ``e``) would reach the node as an integer or a float, which its string parameter refuses; such a string goes
+    single-quoted, which the parser keeps a string. Everything else as ``str`` writes it."""
+    text = str(value)
+    if isinstance(value, str):
+        try:
+            float(text)
+        except ValueError:
+            return text
+        return "'" + text.replace("'", "''") + "'"
+    return text
 
 
 def params_file_value(path: Path, name: str, default: float) -> float:
