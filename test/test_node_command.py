@@ -1,8 +1,9 @@
 """The command line bringup starts a node with: every parameter reaches the node with the type it was given.
 
-A per-run keystore's run id is 16 hex digits; about one run in 1,850 they are all decimal digits, and the node's
-parameter parser (YAML, typed by the look of a plain scalar) read such an id as an integer, which the string
-parameter ``run_id`` refused: the node died at start-up (seen once in a full test run)."""
+A per-run keystore's run id is 16 hex digits; about one run in 1,850 they are all decimal digits (and about as
+often again decimal digits around one ``e``, which reads as a float), and the node's parameter parser (YAML, typed
+by the look of a plain scalar) read such an id as a number, which the string parameter ``run_id`` refused: the
+node died at start-up (seen once in a full test run)."""
 
 from __future__ import annotations
 
