@@ -14,6 +14,8 @@ from pathlib import Path
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
+from grid_sim_node.ros.timing import GET_STATE_ANSWER_S
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -159,15 +161,23 @@ class Probe:
                 os.environ[k] = v
 
 
-GET_STATE_ANSWER_S = 2.0  # a get_state answer not in by then is taken as lost (the service logs "failed to send
-# response (timeout)" on a loaded host) and asked again; get_state changes nothing, so asking twice is safe
+# a get_state answer not in by GET_STATE_ANSWER_S is taken as lost (the service logs "failed to send response
+# (timeout)" on a loaded host) and asked again; get_state changes nothing, so asking twice is safe
 
 
 def wait_active(probe: Probe, name: str, timeout_s: float = 60.0) -> bool:
     """Poll ``<name>/get_state`` until the managed node is active."""
+    from lifecycle_msgs.msg import State
+
+    return wait_state(probe, name, State.PRIMARY_STATE_ACTIVE, timeout_s)
+
+
+def wait_state(probe: Probe, name: str, state: int, timeout_s: float = 60.0) -> bool:
+    """Poll ``<name>/get_state`` until the managed node answers that it is in primary state ``state`` (a node
+    started again after a SIGKILL: only the new process can answer, the dead one's service lingering in the graph
+    until its DDS lease runs out)."""
     import time
 
-    from lifecycle_msgs.msg import State
     from lifecycle_msgs.srv import GetState
 
     client = probe.node.create_client(GetState, f"{name}/get_state")
@@ -180,7 +190,7 @@ def wait_active(probe: Probe, name: str, timeout_s: float = 60.0) -> bool:
                 probe.spin()
             if not fut.done():
                 client.remove_pending_request(fut)
-            elif fut.result().current_state.id == State.PRIMARY_STATE_ACTIVE:
+            elif fut.result().current_state.id == state:
                 probe.node.destroy_client(client)
                 return True
         probe.spin(0.02)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lifecycle_msgs.msg import State
 from ros_helpers import (
     ROOT,
     Probe,
@@ -21,6 +22,7 @@ from ros_helpers import (
     start_bringup,
     stop_bringup,
     wait_active,
+    wait_state,
 )
 
 from bess_dist_ctrl.ros.bringup import ZONE_MODULE, node_command
@@ -74,10 +76,10 @@ def test_a_controller_killed_with_sigkill_and_started_again_rejoins_and_the_feed
                                               "controller.yaml"),
                                  env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         # the dead process's service may still be in the graph (until its DDS lease runs out): a request sent
-        # before the new server is discovered reaches nobody, so give discovery a moment first
-        end = time.monotonic() + 5.0
-        while time.monotonic() < end:
-            probe.spin(0.1)
+        # before the new server is matched reaches nobody, so wait until the new process answers, unconfigured
+        # (5 s of spinning instead lost the transition once under a full make test's load)
+        assert wait_state(probe, "/bess_ctrl_21", State.PRIMARY_STATE_UNCONFIGURED, 60.0), \
+            "the restarted controller never answered get_state"
         ok = probe.change_state("/bess_ctrl_21", CONFIGURE, timeout_s=60.0)
         if not ok or not probe.change_state("/bess_ctrl_21", ACTIVATE, timeout_s=60.0):
             fresh.send_signal(signal.SIGINT)

@@ -325,6 +325,33 @@ class Bringup:
         finally:
             node.destroy_client(client)
 
+    def wait_fresh(self, node: Node, target: str, timeout_s: float) -> None:
+        """Until ``target``, started again, answers its get_state as unconfigured: a killed node's services linger
+        in the graph until its DDS lease runs out, and a transition asked before the new server is matched reaches
+        nobody. A question not answered in ``timing.GET_STATE_ANSWER_S`` is asked again; LaunchError after
+        ``timeout_s``."""
+        client = node.create_client(GetState, f"{self.ns}/{target}/get_state")
+        end = time.monotonic() + timeout_s
+        try:
+            while True:
+                self._spin_until(node, lambda: client.service_is_ready(), max(end - time.monotonic(), 0.0),
+                                 f"{target}/get_state")
+                future = client.call_async(GetState.Request())
+                answer_by = min(end, time.monotonic() + timing.GET_STATE_ANSWER_S)
+                while not future.done() and time.monotonic() < answer_by:
+                    self._check_children()
+                    rclpy.spin_once(node, timeout_sec=0.05)
+                    self._report_periods(node)
+                if future.done() and future.result().current_state.id == State.PRIMARY_STATE_UNCONFIGURED:
+                    return
+                if not future.done():
+                    client.remove_pending_request(future)
+                if time.monotonic() > end:
+                    raise LaunchError(f"timed out after {timeout_s:.0f} s waiting for {target}, started again, "
+                                      "to answer as unconfigured")
+        finally:
+            node.destroy_client(client)
+
     def process_of(self, node_name: str) -> str:
         """The name of the process that runs node ``node_name`` (the container's, for its zone controllers)."""
         in_container = self.args.container and node_name.startswith("bess_ctrl_")

@@ -57,6 +57,7 @@ from bess_msgs_py.messages import PeriodSummary
 from bess_msgs_py.protocol import OPTIMISED
 from grid_sim_node.config import DEFAULT_SYSTEM_FILE, SystemConfig, load_system
 from grid_sim_node.limits import over_voltage, under_voltage
+from grid_sim_node.ros import timing
 from grid_sim_node.ros.common import ROUND_QOS
 
 START_PERIOD = 690  # 11:30 with 60 s periods, as the in-process campaign
@@ -193,6 +194,7 @@ class ScenarioRun:
             b.spin_for(node, RESTART_SETTLE_S)
             b.respawn(who)
         b.spin_for(node, RESTART_SETTLE_S)
+        b.wait_fresh(node, who, timing.SERVICE_TIMEOUT_S)  # the new process, not the dead one's lingering service
         b.change_state(node, who, 1)  # TRANSITION_CONFIGURE
         b.change_state(node, who, 3)  # TRANSITION_ACTIVATE
         self.events["restarted"] = time.monotonic()

@@ -33,6 +33,7 @@ BAG_FLUSH_S = 2.0  # default of the recorder's flush_interval_s: a SIGKILL loses
 # bringup (wall clock, s)
 RECORDER_READY_TIMEOUT_S = 60.0  # the recorder's subscriptions must appear in the graph within this
 SERVICE_TIMEOUT_S = 30.0  # a lifecycle service must appear within this
+GET_STATE_ANSWER_S = 2.0  # a get_state question not answered by then is asked again (a node started again)
 DRAIN_S = 2.0  # after the last period summary: the recorder drains the final messages
 STOP_TIMEOUT_S = 10.0  # a process that ignores SIGINT this long is killed
 TRANSITION_MARGIN_S = 10.0  # a transition may take this long beyond what the node itself waits
