@@ -83,3 +83,28 @@ def test_bringup_runs_with_a_run_id_of_decimal_digits(tmp_path):
     summary = json.loads(next(ln for ln in proc.stdout.splitlines() if ln.strip()))
     assert summary["authentication"] and summary["periods"] == 1 and summary["iterations_total"] == 84
     assert all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
+
+
+def test_waiting_for_a_restarted_node_gives_up_by_name(tmp_path, monkeypatch):
+    """``Bringup.wait_fresh`` (before a restarted node is configured) ends in a LaunchError naming the node when
+    no new process answers, within its bound."""
+    rclpy = pytest.importorskip("rclpy")
+    import time
+
+    from bess_dist_ctrl.ros.bringup import Bringup, parse_args
+    from bess_msgs_py.errors import LaunchError
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.randint(1, 101)))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    rclpy.init()
+    try:
+        node = rclpy.create_node("wait_fresh_probe")
+        b = Bringup(parse_args(["--mode", "distributed", "--case", "static", "--bag", str(tmp_path / "bag"),
+                                "--no-authentication"]))
+        start = time.monotonic()
+        with pytest.raises(LaunchError, match="bess_ctrl_99, started again"):
+            b.wait_fresh(node, "bess_ctrl_99", 1.0)
+        assert 1.0 <= time.monotonic() - start < 5.0
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()

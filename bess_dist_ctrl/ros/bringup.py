@@ -333,22 +333,23 @@ class Bringup:
         client = node.create_client(GetState, f"{self.ns}/{target}/get_state")
         end = time.monotonic() + timeout_s
         try:
-            while True:
-                self._spin_until(node, lambda: client.service_is_ready(), max(end - time.monotonic(), 0.0),
-                                 f"{target}/get_state")
-                future = client.call_async(GetState.Request())
+            while time.monotonic() < end:
+                future = client.call_async(GetState.Request()) if client.service_is_ready() else None
                 answer_by = min(end, time.monotonic() + timing.GET_STATE_ANSWER_S)
-                while not future.done() and time.monotonic() < answer_by:
+                while (future is None or not future.done()) and time.monotonic() < answer_by:
                     self._check_children()
                     rclpy.spin_once(node, timeout_sec=0.05)
                     self._report_periods(node)
+                    if future is None and client.service_is_ready():
+                        break  # the service appeared: ask now
+                if future is None:
+                    continue
                 if future.done() and future.result().current_state.id == State.PRIMARY_STATE_UNCONFIGURED:
                     return
                 if not future.done():
                     client.remove_pending_request(future)
-                if time.monotonic() > end:
-                    raise LaunchError(f"timed out after {timeout_s:.0f} s waiting for {target}, started again, "
-                                      "to answer as unconfigured")
+            raise LaunchError(f"timed out after {timeout_s:.0f} s waiting for {target}, started again, to answer "
+                              "its get_state as unconfigured")
         finally:
             node.destroy_client(client)
 
