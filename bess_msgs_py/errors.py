@@ -68,5 +68,9 @@ class LaunchError(BessError, RuntimeError):
     """Bringup could not start, drive or stop the processes of a run."""
 
 
+class LaunchTimeout(LaunchError):  # noqa: N818 - a LaunchError that says which kind
+    """A bounded wait of bringup ran out: a service, an answer or a transition did not come in time."""
+
+
 class FigureSkipped(BessError):  # noqa: N818 - it names what happens to the figure
     """A report figure cannot be drawn from the runs given (the reason says which run is missing)."""

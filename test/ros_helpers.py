@@ -161,10 +161,6 @@ class Probe:
                 os.environ[k] = v
 
 
-# a get_state answer not in by GET_STATE_ANSWER_S is taken as lost (the service logs "failed to send response
-# (timeout)" on a loaded host) and asked again; get_state changes nothing, so asking twice is safe
-
-
 def wait_active(probe: Probe, name: str, timeout_s: float = 60.0) -> bool:
     """Poll ``<name>/get_state`` until the managed node is active."""
     from lifecycle_msgs.msg import State
@@ -185,6 +181,8 @@ def wait_state(probe: Probe, name: str, state: int, timeout_s: float = 60.0) -> 
     while time.monotonic() < end:
         if client.service_is_ready():
             fut = client.call_async(GetState.Request())
+            # an answer not in by then is taken as lost (the service logs "failed to send response (timeout)" on a
+            # loaded host) and asked again; get_state changes nothing, so asking twice is safe
             answer_by = min(end, time.monotonic() + GET_STATE_ANSWER_S)
             while not fut.done() and time.monotonic() < answer_by:
                 probe.spin()

@@ -48,7 +48,7 @@ from std_msgs.msg import Float64MultiArray
 from bess_dist_ctrl.analysis.progress import PERIOD_PROGRESS, Progress
 from bess_dist_ctrl.ros.keys import create as create_keys
 from bess_msgs_py import topics
-from bess_msgs_py.errors import BessError, LaunchError
+from bess_msgs_py.errors import BessError, LaunchError, LaunchTimeout
 from bess_msgs_py.messages import PeriodSummary
 from grid_sim_node.choices import AS_CONFIGURED, CASES, CENTRALIZED, DISTRIBUTED, PLANT_MODELS, PLANT_MODES, VARIANTS
 from grid_sim_node.config import CONFIG_DIR, DEFAULT_SYSTEM_FILE, load_system
@@ -278,7 +278,7 @@ class Bringup:
         end = time.monotonic() + timeout_s
         while not done():
             if time.monotonic() > end:
-                raise LaunchError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+                raise LaunchTimeout(f"timed out after {timeout_s:.0f} s waiting for {what}")
             self._check_children()
             rclpy.spin_once(node, timeout_sec=0.05)
             self._report_periods(node)
@@ -328,30 +328,18 @@ class Bringup:
     def wait_fresh(self, node: Node, target: str, timeout_s: float) -> None:
         """Until ``target``, started again, answers its get_state as unconfigured: a killed node's services linger
         in the graph until its DDS lease runs out, and a transition asked before the new server is matched reaches
-        nobody. A question not answered in ``timing.GET_STATE_ANSWER_S`` is asked again; LaunchError after
-        ``timeout_s``."""
-        client = node.create_client(GetState, f"{self.ns}/{target}/get_state")
+        nobody. A question not answered in ``timing.GET_STATE_ANSWER_S`` is asked again (``get_state``);
+        LaunchTimeout after ``timeout_s``."""
         end = time.monotonic() + timeout_s
-        try:
-            while time.monotonic() < end:
-                future = client.call_async(GetState.Request()) if client.service_is_ready() else None
-                answer_by = min(end, time.monotonic() + timing.GET_STATE_ANSWER_S)
-                while (future is None or not future.done()) and time.monotonic() < answer_by:
-                    self._check_children()
-                    rclpy.spin_once(node, timeout_sec=0.05)
-                    self._report_periods(node)
-                    if future is None and client.service_is_ready():
-                        break  # the service appeared: ask now
-                if future is None:
-                    continue
-                if future.done() and future.result().current_state.id == State.PRIMARY_STATE_UNCONFIGURED:
-                    return
-                if not future.done():
-                    client.remove_pending_request(future)
-            raise LaunchError(f"timed out after {timeout_s:.0f} s waiting for {target}, started again, to answer "
-                              "its get_state as unconfigured")
-        finally:
-            node.destroy_client(client)
+        while (left := end - time.monotonic()) > 0:
+            try:
+                state = self.get_state(node, target, min(timing.GET_STATE_ANSWER_S, left))
+            except LaunchTimeout:
+                continue  # no answer in time (the dead process's service, or the new one not matched yet): ask again
+            if state == State.PRIMARY_STATE_UNCONFIGURED:
+                return
+        raise LaunchTimeout(f"timed out after {timeout_s:.0f} s waiting for {target}, started again, to answer its "
+                            "get_state as unconfigured")
 
     def process_of(self, node_name: str) -> str:
         """The name of the process that runs node ``node_name`` (the container's, for its zone controllers)."""
