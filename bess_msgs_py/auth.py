@@ -4,12 +4,12 @@ Every packet that can move a battery or steer another controller carries one tag
 extra ``layout.dim`` entries of its ``Float64MultiArray`` (size 0, stride 0, after the data blocks),
 so the message stays the standard type every ROS tool decodes::
 
-    label = "mac:<receiver node>:<run id>:<64 hex digits>"
+    label = "mac:<receiver node>:<run id>:<32 hex digits>"
 
-The tag is keyed BLAKE2b-256 (RFC 7693's MAC mode), under the key of the (sender, receiver) link, of
-the run id, the relative
-topic, the labels and sizes of the data blocks and the float64 data (which holds the (period,
-iteration) key and the stamp). A node holds only the keys of its own links
+The tag is keyed BLAKE2b with a 128-bit output (RFC 7693's MAC mode; the output length is a parameter of
+the hash, not a cut of a longer digest), under the 256-bit key of the (sender, receiver) link, of the
+run id, the relative topic, the labels and sizes of the data blocks and the float64 data (which holds
+the (period, iteration) key and the stamp). A node holds only the keys of its own links
 (:mod:`bess_dist_ctrl.keys` writes one file per node), so it cannot forge another node's packets
 to a third node. The tag gives integrity and origin, not confidentiality (docs/security.md). A packet
 from another run fails by its run id.
@@ -32,7 +32,8 @@ from bess_msgs_py import cdr
 from bess_msgs_py.errors import ConfigError, MessageRejected
 
 TAG_PREFIX = cdr.TAG_LABEL
-TAG_HEX = cdr.TAG_VARIABLE  # the 256-bit tag as hex digits
+TAG_HEX = cdr.TAG_VARIABLE  # the tag as hex digits
+DIGEST_BYTES = TAG_HEX // 2  # 128-bit tags: a forgery succeeds with probability 2^-128 per try (docs/security.md)
 KEY_BYTES = 32
 KEYSTORE_SUFFIX = ".key.json"
 
@@ -100,20 +101,20 @@ class Authenticator:
         made once per layout (a topic's layout rarely changes, and the dims tuple of one layout is one object)."""
         started = self._started.get((peer, topic))
         if started is None or started[0] is not dims:
-            state = hashlib.blake2b(key=self.keys[peer], digest_size=32)
+            state = hashlib.blake2b(key=self.keys[peer], digest_size=DIGEST_BYTES)
             state.update(_header(self.run_id, topic, dims))
             started = self._started[(peer, topic)] = (dims, state)
         return started[1]
 
     def _tag(self, peer: str, topic: str, dims: cdr.Dims, values: np.ndarray) -> bytes:
-        """The 64 hex digits of the tag of ``values`` on ``topic`` with ``dims`` under the link to ``peer``: keyed
-        BLAKE2b with a 256-bit digest (RFC 7693's MAC mode, in Python's standard library) of the header and the
+        """The 32 hex digits of the tag of ``values`` on ``topic`` with ``dims`` under the link to ``peer``: keyed
+        BLAKE2b with a 128-bit digest (RFC 7693's MAC mode, in Python's standard library) of the header and the
         data, continued from the hash state of the header (:meth:`_state`). Measured in the nodes, HMAC-SHA256
         through OpenSSL cost about twice as much per packet (docs/security.md)."""
         return _continued(self._state(peer, topic, dims), values)
 
     def sign(self, topic: str, dims: cdr.Dims, data: np.ndarray, receivers: list[str] | tuple[str, ...]) -> bytes:
-        """The CDR bytes of the message with one tag per receiver: each tag's 64 hex digits joined into the fixed
+        """The CDR bytes of the message with one tag per receiver: each tag's hex digits joined into the fixed
         bytes of :func:`cdr.tagged_frame`, the data after them (the frame and the receivers' header states of the
         topic's last layout and receivers kept per topic)."""
         values = np.ascontiguousarray(data, dtype="<f8")
@@ -161,7 +162,7 @@ class Authenticator:
 
 
 def _continued(state: object, values: np.ndarray) -> bytes:
-    """The 64 hex digits of a tag: a copy of the link's keyed header state (``Authenticator._state``) continued
+    """The hex digits of a tag: a copy of the link's keyed header state (``Authenticator._state``) continued
     with the packet's float64 data."""
     tag = state.copy()  # type: ignore[attr-defined]
     tag.update(values)

@@ -27,7 +27,7 @@ from bess_msgs_py.errors import MalformedCdrError
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 TAG_LABEL = "mac:"  # a dimension label of an authentication tag (bess_msgs_py.auth)
-TAG_VARIABLE = 64  # its last 64 characters (the tag's hex digits) change from message to message
+TAG_VARIABLE = 32  # its last 32 characters (the tag's hex digits: 128 bits) change from message to message
 _U32 = struct.Struct("<I")
 _U32X2 = struct.Struct("<II")
 _HEADER = len(CDR_LE_HEADER)
@@ -109,12 +109,12 @@ def _assemble(n_dims: int, body: bytes, data_offset: int, values: np.ndarray) ->
     return b"".join((prefix, count, pad, values.tobytes()))
 
 
-Tag = tuple[str, bytes]  # an authentication tag: its label head "mac:<receiver>:<run id>:" and its 64 hex digits
+Tag = tuple[str, bytes]  # an authentication tag: its label head "mac:<receiver>:<run id>:" and its hex digits
 
 
 @lru_cache(maxsize=1024)
 def _tag_parts(head: str) -> tuple[bytes, bytes]:
-    """The bytes of a tag dimension with label head ``head`` before and after its 64 hex digits."""
+    """The bytes of a tag dimension with label head ``head`` before and after its TAG_VARIABLE hex digits."""
     chunk = _dim_chunk(head + "0" * TAG_VARIABLE, 0, 0)
     start = 4 + len(head.encode("utf-8"))
     return chunk[:start], chunk[start + TAG_VARIABLE:]
@@ -123,7 +123,7 @@ def _tag_parts(head: str) -> tuple[bytes, bytes]:
 @lru_cache(maxsize=256)
 def tagged_frame(dims: Dims, heads: tuple[str, ...], n_values: int) -> tuple[bytes, ...]:
     """The fixed bytes of a message of ``dims`` (no tags among them) and ``n_values`` float64 values with one tag
-    dimension per label head appended: ``len(heads) + 1`` pieces, which the tags' 64 hex digits go between and
+    dimension per label head appended: ``len(heads) + 1`` pieces, which the tags' hex digits go between and
     the values' bytes after (cached: a topic's layout and receivers rarely change)."""
     if not heads:
         raise ValueError("tagged_frame: expected at least one tag")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from bess_dist_ctrl.ros.keys import create
-from bess_msgs_py import cdr, topics
+from bess_msgs_py import auth, cdr, topics
 from bess_msgs_py.auth import Authenticator, keystore_file
 from bess_msgs_py.errors import ConfigError, MessageRejected
 from bess_msgs_py.messages import Multipliers, Setpoint
@@ -62,8 +62,9 @@ def test_a_genuine_tag_verifies_and_the_message_stays_a_standard_float64_multi_a
     assert label.startswith("mac:grid_sim:") and label != msg.layout.dim[-1].label and (size, stride) == (0, 0)
     # a digit corrupted into a non-ASCII byte on a known layout: the plain decoder shows it replaced, the check refuses
     broken = bytearray(other)
-    broken[broken.index(cdr.decode(other).dims[-1][0][-64:].encode())] = 0xE9
-    assert cdr.decode(bytes(broken)).dims[-1][0].endswith("\ufffd" + cdr.decode(other).dims[-1][0][-63:])
+    digits = cdr.decode(other).dims[-1][0][-cdr.TAG_VARIABLE:]
+    broken[broken.index(digits.encode())] = 0xE9
+    assert cdr.decode(bytes(broken)).dims[-1][0].endswith("\ufffd" + digits[1:])
     with pytest.raises(MessageRejected, match="does not verify"):
         plant.verify(SETPOINT_25, bytes(broken), "bess_ctrl_25")
     plant.verify(SETPOINT_25, other, "bess_ctrl_25")
@@ -87,7 +88,7 @@ def test_the_tag_is_keyed_blake2b_of_run_topic_layout_and_data_whatever_was_sign
         dims, data = message.dims_and_data()
         layout = "\x1f".join(f"{label}:{size}" for label, size, _ in dims)
         cover = b"\x00".join((run_id.encode(), topic.encode(), layout.encode(), b"")) + data.astype("<f8").tobytes()
-        expected = hashlib.blake2b(cover, key=key, digest_size=32).hexdigest()
+        expected = hashlib.blake2b(cover, key=key, digest_size=auth.DIGEST_BYTES).hexdigest()
         raw = zone.sign(topic, dims, data, ["grid_sim"])
         label = cdr.decode(raw).dims[-1][0]
         assert label == f"mac:grid_sim:{run_id}:{expected}"
