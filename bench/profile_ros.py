@@ -3,15 +3,24 @@
 Runs ``bringup`` (distributed, the day case, a stretch of periods) with a ``sitecustomize`` on the
 processes' path that wraps, in every node, the zone callbacks, the round-machine events, the wire layer
 (``Wire.encode``, ``ManagedNode.receive``: tag and decode) and ``Publisher.publish`` with a timer of the
-CPU time of the calling thread. Nothing of the package is changed; the wrappers cost about a microsecond a
-call. Prints one JSON object: per role (``plant``, ``controllers``) and call, the count, the CPU seconds
-and the microseconds per call, beside each process's CPU seconds and the run's wall time. An
-authenticated run also gives the tags' share of all the run's CPU, measured inside one run (so a host
-that is slower or faster that minute scales both sides): at least the keyed hashes (``auth._tag``),
-at most everything signing and verifying do, their encoding and decoding included, which an
-unauthenticated run does too (``authentication_share_of_cpu``).
+CPU time of the calling thread. Nothing of the package is changed. A wrapper reads the thread's CPU clock
+twice, a system call of about 1 us each on this host, so a timed call costs about 2 us more than it
+would, and an enclosing call carries that cost of every timed call inside it. Prints one JSON object:
+per role (``plant``, ``controllers``) and call, the count, the CPU seconds and the microseconds per call,
+beside each process's CPU seconds and the run's wall time.
+
+The tags' cost is the difference of ``encode`` and ``receive`` between a run with and one without
+authentication. ``--tag-calls`` also times the tag calls themselves (``Authenticator.sign``, ``verify``,
+``_tag``) and gives their share of all the run's CPU, measured inside one run (so a host that is slower
+or faster that minute scales both sides): at least the keyed hashes (``auth._tag``), at most everything
+signing and verifying do, their encoding and decoding included, which an unauthenticated run does too
+(``authentication_share_of_cpu``). Those timers sit inside ``encode`` and ``receive``, which then read
+one (sign) or two (verify, ``_tag``) timed calls dearer: 3-6 and 7-13 us a call in the nodes (two runs),
+as much as the tags themselves cost there or more. Compare ``encode`` and ``receive`` without
+``--tag-calls``.
 
     PYTHONPATH=. .venv/bin/python bench/profile_ros.py [--first-period 600] [--periods 240] [--no-authentication]
+        [--tag-calls]
 """
 
 from __future__ import annotations
@@ -33,9 +42,9 @@ WRAPPED = {
     "bess_dist_ctrl.ros.zone_node": [("ZoneControllerNode", ("_on_measurement", "_on_multipliers", "_tick"),
                                       "callback.")],
     "rclpy.publisher": [("Publisher", ("publish",), "")],
-    # the tags (authenticated runs): signing (hash and encode), verifying (decode and hash), the hash alone
-    "bess_msgs_py.auth": [("Authenticator", ("sign", "verify", "_tag"), "auth.")],
 }
+# the tags (authenticated runs, --tag-calls): signing (hash and encode), verifying (decode and hash), the hash alone
+TAG_CALLS = {"bess_msgs_py.auth": [("Authenticator", ("sign", "verify", "_tag"), "auth.")]}
 
 SITECUSTOMIZE = '''
 import atexit, importlib.machinery, os, sys, time
@@ -105,12 +114,17 @@ def main() -> int:
     ap.add_argument("--first-period", type=int, default=600, help="first period of the day case (600 = 10:00)")
     ap.add_argument("--periods", type=int, default=240, help="periods to run")
     ap.add_argument("--no-authentication", action="store_true", help="run without message authentication")
+    ap.add_argument("--tag-calls", action="store_true",
+                    help="also time the tag calls (their timers inflate encode and receive, see above)")
     args = ap.parse_args()
+    if args.tag_calls and args.no_authentication:
+        ap.error("--tag-calls times the tags of an authenticated run; drop --no-authentication")
+    wrapped = {**WRAPPED, **TAG_CALLS} if args.tag_calls else WRAPPED
     with tempfile.TemporaryDirectory(prefix="profile_ros_") as tmp:
         site, out = Path(tmp) / "site", Path(tmp) / "calls"
         site.mkdir()
         out.mkdir()
-        (site / "sitecustomize.py").write_text(SITECUSTOMIZE.format(wrapped=WRAPPED, out=str(out)))
+        (site / "sitecustomize.py").write_text(SITECUSTOMIZE.format(wrapped=wrapped, out=str(out)))
         env = ros_env()
         env["PYTHONPATH"] = f"{site}:{env['PYTHONPATH']}"
         extra = ["--first-period", str(args.first_period), "--periods", str(args.periods)]
@@ -128,14 +142,14 @@ def main() -> int:
                 totals[who][label][1] += ns / 1e9
     cpu = run["cpu_s"]
     result = {
-        "authentication": not args.no_authentication, "periods": run["periods"],
+        "authentication": not args.no_authentication, "tag_calls_timed": args.tag_calls, "periods": run["periods"],
         "iterations": run["iterations_total"], "run_s": run["run_s"],
         "cpu_s": {"plant": cpu["grid_sim"], "recorder": cpu["recorder"],
                   "controllers": round(sum(c for n, c in cpu.items() if n.startswith("bess_ctrl_")), 2)},
         "calls": {who: {label: {"count": int(n), "cpu_s": round(s, 3), "us_per_call": round(1e6 * s / n, 1)}
                         for label, (n, s) in sorted(calls.items())} for who, calls in sorted(totals.items())},
     }
-    if not args.no_authentication:
+    if args.tag_calls:
         result["authentication_share_of_cpu"] = authentication_share(totals, sum(cpu.values()))
     print(json.dumps(result))
     return 0
