@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from bess_dist_ctrl.ros.keys import create
-from bess_msgs_py import auth, cdr, topics
+from bess_msgs_py import cdr, topics
 from bess_msgs_py.auth import Authenticator, keystore_file
 from bess_msgs_py.errors import ConfigError, MessageRejected
 from bess_msgs_py.messages import Multipliers, Setpoint
@@ -88,7 +88,7 @@ def test_the_tag_is_keyed_blake2b_of_run_topic_layout_and_data_whatever_was_sign
         dims, data = message.dims_and_data()
         layout = "\x1f".join(f"{label}:{size}" for label, size, _ in dims)
         cover = b"\x00".join((run_id.encode(), topic.encode(), layout.encode(), b"")) + data.astype("<f8").tobytes()
-        expected = hashlib.blake2b(cover, key=key, digest_size=auth.DIGEST_BYTES).hexdigest()
+        expected = hashlib.blake2b(cover, key=key, digest_size=16).hexdigest()  # 128-bit tags (docs/security.md)
         raw = zone.sign(topic, dims, data, ["grid_sim"])
         label = cdr.decode(raw).dims[-1][0]
         assert label == f"mac:grid_sim:{run_id}:{expected}"
