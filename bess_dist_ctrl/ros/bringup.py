@@ -421,6 +421,10 @@ class Bringup:
                 "iterations_max": int(max(iterations, default=0)),
                 "converged_periods": sum(s.converged for s in self.summaries.values()), **gap,
                 "startup_s": round(t_active - t0, 3), "run_s": round(t_done - t_active, 3),
+                # when each period's summary reached bringup (steady clock, the machine's CLOCK_MONOTONIC, so runs
+                # started side by side can be compared period by period: bench/bench_auth.py)
+                "activated_at_s": round(t_active, 4),
+                "period_done_s": [[s.period, round(t - t_active, 4)] for t, s in self.summary_log],
                 "cpu_s": {n: round(c, 2) for n, c in self.cpu_s.items() if c is not None}, "exit_codes": codes}
 
     def _case_done(self) -> bool:
