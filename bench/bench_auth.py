@@ -118,6 +118,8 @@ def main() -> int:
         if kind == "pair":
             with_s, without_s = (second_s, first_s) if flags[0][1] == "without" else (first_s, second_s)
             row["overhead"] = round(with_s / without_s - 1.0, 4)
+            cpu_with, cpu_without = row["cpu_s"][::-1] if flags[0][1] == "without" else row["cpu_s"]
+            row["cpu_overhead"] = round(cpu_with / cpu_without - 1.0, 4)  # whole runs: their lone tails included
             pairs.append(row)
         else:
             row["second_over_first"] = round(second_s / first_s - 1.0, 4)
@@ -129,6 +131,8 @@ def main() -> int:
         "authentication_overhead_mean": round(float(overheads.mean()), 4) if len(overheads) else None,
         "authentication_overhead_se": (round(float(overheads.std(ddof=1) / np.sqrt(len(overheads))), 4)
                                        if len(overheads) > 1 else None),
+        "authentication_cpu_overhead_mean": (round(float(np.mean([r["cpu_overhead"] for r in pairs])), 4)
+                                             if pairs else None),
         "control_deviation_max": (round(max(abs(r["second_over_first"]) for r in controls), 4) if controls else None),
     }
     print(json.dumps(result))
