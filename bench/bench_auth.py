@@ -13,8 +13,9 @@ domain, so that whatever slows the host slows both:
 * the pair's figure is the ratio of the two spans; the pairs alternate which feeder is started first, and
   control pairs run the same configuration twice (their ratio is the method's own noise: it should read 1).
 
-Both feeders share 2 cores, so each runs at about half its speed alone; the ratio is that of their costs
-under the same contention. Prints one JSON object.
+Both feeders share 2 cores, so each runs at a half to a third of its speed alone; the ratio is that of their
+costs under the same contention (which may make the tags' share larger than on a feeder alone). Prints one
+JSON object: per pair the wall and CPU figures, their means, the controls' largest deviation.
 """
 
 from __future__ import annotations
