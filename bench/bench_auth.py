@@ -24,16 +24,15 @@ import argparse
 import json
 import random
 import shutil
-import subprocess
 import sys
 import tempfile
-import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
-from ros_helpers import ros_env, start_bringup
+from ros_helpers import ros_env, run_bringup
 
 PLAIN = ["--no-authentication"]
 
@@ -65,29 +64,12 @@ def common_span(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarra
 
 def _run_together(runs: list[tuple[Path, list[str], dict[str, str]]], periods: int,
                   timeout_s: float) -> list[dict]:
-    """Start every (bag, flags, env) bringup of the day at once; their JSON summaries once all have ended."""
-    procs = [start_bringup(bag, "distributed", "day", env, ["--periods", str(periods), "--quiet", *flags])
-             for bag, flags, env in runs]
-    outputs: list[tuple[str, str]] = [("", "")] * len(procs)
-
-    def wait(i: int) -> None:
-        try:
-            outputs[i] = procs[i].communicate(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            procs[i].send_signal(2)
-            outputs[i] = procs[i].communicate(timeout=60)
-
-    threads = [threading.Thread(target=wait, args=(i,)) for i in range(len(procs))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    summaries = []
-    for proc, (out, err) in zip(procs, outputs, strict=True):
-        if proc.returncode != 0:
-            raise RuntimeError(f"bringup exited {proc.returncode}:\n{err[-4000:]}")
-        summaries.append(json.loads([ln for ln in out.splitlines() if ln.strip()][-1]))
-    return summaries
+    """Start every (bag, flags, env) bringup of the day at once; their JSON summaries once all have ended (a run
+    that fails or times out raises, as ``run_bringup`` does)."""
+    with ThreadPoolExecutor(max_workers=len(runs)) as pool:
+        futures = [pool.submit(run_bringup, bag, "distributed", "day", env,
+                               ["--periods", str(periods), "--quiet", *flags], timeout_s) for bag, flags, env in runs]
+        return [f.result() for f in futures]
 
 
 def main() -> int:
