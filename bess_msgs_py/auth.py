@@ -61,8 +61,13 @@ class Authenticator:
     # changes, and the dims tuple of one layout is one object (the CDR plans and the message layouts cache it)
     _started: dict[tuple[str, str], tuple[cdr.Dims, object]] = field(default_factory=dict, compare=False,
                                                                       repr=False)
-    # topic -> (dims, receivers, number of values, tagged_frame, the receivers' header states) of its last packet
+    # topic -> (dims, receivers, number of values, the frame's first piece, ((receiver's header state, the frame's
+    # piece after its tag), ...)) of its last packet
     _signing: dict[str, tuple] = field(default_factory=dict, compare=False, repr=False)
+    _head: str = field(init=False, compare=False, repr=False)  # the label head of this node's tags in this run
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_head", _tag_head(self.node, self.run_id))
 
     @classmethod
     def load(cls, directory: Path | str, node: str, run_id: str = "") -> Authenticator:
@@ -107,31 +112,32 @@ class Authenticator:
         return started[1]
 
     def _tag(self, peer: str, topic: str, dims: cdr.Dims, values: np.ndarray) -> bytes:
-        """The 32 hex digits of the tag of ``values`` on ``topic`` with ``dims`` under the link to ``peer``: keyed
-        BLAKE2b with a 128-bit digest (RFC 7693's MAC mode, in Python's standard library) of the header and the
-        data, continued from the hash state of the header (:meth:`_state`). Measured in the nodes, HMAC-SHA256
-        through OpenSSL cost about twice as much per packet (docs/security.md)."""
-        return _continued(self._state(peer, topic, dims), values)
+        """The 32 hex digits of the tag of ``values`` on ``topic`` with ``dims`` under the link to ``peer``
+        (what :meth:`sign` and :meth:`verify` compute, one call for tests and tools)."""
+        return _continued(self._state(peer, topic, dims), np.ascontiguousarray(values, dtype="<f8").tobytes())
 
     def sign(self, topic: str, dims: cdr.Dims, data: np.ndarray, receivers: list[str] | tuple[str, ...]) -> bytes:
         """The CDR bytes of the message with one tag per receiver: each tag's hex digits joined into the fixed
         bytes of :func:`cdr.tagged_frame`, the data after them (the frame and the receivers' header states of the
-        topic's last layout and receivers kept per topic)."""
-        values = np.ascontiguousarray(data, dtype="<f8")
-        receivers = tuple(receivers)  # the same object if it is one (the nodes' Wire keeps tuples)
-        if not receivers:  # nobody to tag it for (a zone without neighbours): the plain message
-            return cdr.encode(dims, values)
+        topic's last layout and receivers kept per topic).
+
+        Written for the nodes' packet rate: in a node, between two packets, the caches have gone cold, and every
+        Python call and buffer conversion then costs several microseconds; so the data are turned into bytes
+        once and each tag hashes those bytes."""
+        payload = np.ascontiguousarray(data, dtype="<f8").tobytes()
         kept = self._signing.get(topic)
-        if kept is None or kept[0] is not dims or kept[1] != receivers or kept[2] != len(values):
-            heads = tuple(_tag_head(r, self.run_id) for r in receivers)
-            kept = self._signing[topic] = (dims, receivers, len(values),
-                                           cdr.tagged_frame(dims, heads, len(values)),
-                                           tuple(self._state(r, topic, dims) for r in receivers))
-        frame, states = kept[3], kept[4]
-        parts = [frame[0]]
-        for state, after in zip(states, frame[1:], strict=True):
-            parts += (_continued(state, values), after)
-        parts.append(values.tobytes())
+        if (kept is None or kept[0] is not dims or kept[2] != len(payload)
+                or (kept[1] is not receivers and kept[1] != tuple(receivers))):
+            receivers = tuple(receivers)
+            if not receivers:  # nobody to tag it for (a zone without neighbours): the plain message
+                return cdr.encode(dims, data)
+            frame = cdr.tagged_frame(dims, tuple(_tag_head(r, self.run_id) for r in receivers), len(payload) // 8)
+            kept = self._signing[topic] = (dims, receivers, len(payload), frame[0], tuple(
+                zip((self._state(r, topic, dims) for r in receivers), frame[1:], strict=True)))
+        parts = [kept[3]]
+        for state, after in kept[4]:
+            parts += (_continued(state, payload), after)
+        parts.append(payload)
         return b"".join(parts)
 
     def verify(self, topic: str, raw: bytes, sender: str) -> cdr.ArrayView:
@@ -139,15 +145,20 @@ class Authenticator:
         return the decoded data without the tags (the messages' ``from_msg`` take it, so a packet is decoded
         once)."""
         try:
-            view, digits = cdr.decode_tag(raw, _tag_head(self.node, self.run_id))
+            view, digits, covered = cdr.decode_tag(raw, self._head)
             if digits is None:  # no tag for this node and run: say which is missing
                 self._refuse_untagged(topic, cdr.decode_tags(raw)[1])
         except cdr.MalformedCdrError as err:
             raise MessageRejected(topic, f"not a serialised Float64MultiArray: {err}") from err
-        if sender not in self.keys:
-            raise MessageRejected(topic, f"no key for the link {sender} -> {self.node}")
+        started = self._started.get((sender, topic))
+        if started is None or started[0] is not view.dims:
+            if sender not in self.keys:
+                raise MessageRejected(topic, f"no key for the link {sender} -> {self.node}")
+            state = self._state(sender, topic, view.dims)
+        else:
+            state = started[1]
         # bytes against bytes: a corrupted tag may hold anything, compare_digest refuses non-ASCII str
-        if not hmac.compare_digest(self._tag(sender, topic, view.dims, view.data), digits):
+        if not hmac.compare_digest(_continued(state, covered), digits):
             raise MessageRejected(topic, f"tag does not verify: not from {sender}, or altered on the way")
         return view
 
@@ -161,11 +172,12 @@ class Authenticator:
         raise MessageRejected(topic, f"from run {head[len(mine):-1]}, not this run ({self.run_id}): replayed or stale")
 
 
-def _continued(state: object, values: np.ndarray) -> bytes:
+def _continued(state: object, payload: bytes) -> bytes:
     """The hex digits of a tag: a copy of the link's keyed header state (``Authenticator._state``) continued
-    with the packet's float64 data."""
+    with the packet's float64 data as bytes (hashing the bytes, not the array: the array's buffer costs
+    microseconds more in a node, where the caches are cold)."""
     tag = state.copy()  # type: ignore[attr-defined]
-    tag.update(values)
+    tag.update(payload)
     return tag.hexdigest().encode()
 
 

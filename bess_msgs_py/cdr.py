@@ -172,16 +172,18 @@ def decode_tags(raw: bytes | bytearray | memoryview) -> tuple[ArrayView, tuple[T
     return ArrayView(data_dims, view.data_offset, view.data), tags
 
 
-def decode_tag(raw: bytes | bytearray | memoryview, head: str) -> tuple[ArrayView, bytes | None]:
+def decode_tag(raw: bytes | bytearray | memoryview, head: str) -> tuple[ArrayView, bytes | None, bytes]:
     """:func:`decode_tags`, but of the tags only the digits of the first one with label head ``head`` (None if
-    the message has none): what a receiver checks, without listing the tags of the others."""
+    the message has none), and the float64 data's bytes: what a receiver checks (the tag covers those bytes),
+    without listing the tags of the others or copying the data out of the array."""
     raw = bytes(raw) if not isinstance(raw, bytes) else raw
     plan = _plan_of(raw)
     if _trailing_tags(plan):
         at = plan.tag_at.get(head)
-        return _view(plan, raw, plan.data_dims), None if at is None else raw[at[0]:at[1]]
+        return (_view(plan, raw, plan.data_dims), None if at is None else raw[at[0]:at[1]],
+                raw[plan.data_pos:plan.data_pos + 8 * plan.n_data])
     view, tags = decode_tags(raw)
-    return view, next((digits for h, digits in tags if h == head), None)
+    return view, next((digits for h, digits in tags if h == head), None), view.data.tobytes()
 
 
 def decode(raw: bytes | bytearray | memoryview) -> ArrayView:
