@@ -1,14 +1,14 @@
 """Benchmark of the ROS 2 system as real processes (localhost, its own ROS_DOMAIN_ID).
 
-Prints: the MAC cost per message and the 24-hour run with and without authentication (``--pairs`` of
-each, in ABBA order; the day figures are means, the overhead that of the summed times; per day the
-rounds the plant had to open again), the static distributed case after start-up (period 0 to the
-end, as the plant measured it), the 24-hour distributed run time, the mean wall time of one
-dual-ascent iteration over DDS (plant -> 7 controllers -> multipliers -> setpoints -> plant) minus
-the in-process time of the same iteration (the DDS round-trip overhead), the same day with every
-controller in one process (``--container``), the floor of the bare message pattern (``floor.py``)
-in both layouts, with and without a recorder, each day against its recorded floor plus the
-in-process maths, and the 24-hour equivalence with ``run_day`` (max |setpoint difference|).
+Prints: the tags' cost per packet (``bench_tags.py``, a tight loop), the 24-hour run with
+and without authentication (``--pairs`` of each, in ABBA order; the day figures are means, the overhead
+that of the summed times; per day the rounds the plant had to open again), the static distributed case
+after start-up (period 0 to the end, as the plant measured it), the 24-hour distributed run time, the
+mean wall time of one dual-ascent iteration over DDS (plant -> 7 controllers -> multipliers ->
+setpoints -> plant) minus the in-process time of the same iteration (the DDS round-trip overhead), the
+same day with every controller in one process (``--container``), the floor of the bare message pattern
+(``floor.py``) in both layouts, with and without a recorder, each day against its recorded floor plus
+the in-process maths, and the 24-hour equivalence with ``run_day`` (max |setpoint difference|).
 
     PYTHONPATH=. .venv/bin/python bench/bench_ros.py [--periods 1440] [--out bags/bench]
 """
@@ -28,6 +28,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+from bench_tags import measure as measure_tags
 from floor import floor_iteration_ms, floor_key
 from ros_helpers import read_bag, ros_env, run_bringup
 
@@ -51,29 +52,6 @@ def plant_report(bag: Path) -> dict[str, float]:
         raise RuntimeError(f"{bag}: no 'case complete' or 'period done' diagnostic from the plant")
     return {"case_s": float(last["case complete"]["seconds"]),
             "resent_rounds": int(last["period done"]["resent_rounds"])}
-
-
-def mac_cost_us(n: int = 20000) -> dict[str, float]:
-    """CPU per message of signing (one tag) and verifying, against building the untagged bytes, in us."""
-    from bess_msgs_py.auth import Authenticator, create_keystore
-    from bess_msgs_py.messages import Setpoint
-
-    directory = tempfile.mkdtemp(prefix="bench_keys_")
-    create_keystore(directory, [("grid_sim", "bess_ctrl_9")])
-    zone, plant = Authenticator.load(directory, "bess_ctrl_9"), Authenticator.load(directory, "grid_sim")
-    msgs = [Setpoint(3, i, 1.0, 0.1, -0.05, 1e-6, 1e-4) for i in range(n)]
-    t0 = time.perf_counter()
-    for m in msgs:
-        m.to_cdr()
-    t1 = time.perf_counter()
-    raws = [zone.sign("bess/node_9/setpoint", *m.dims_and_data(), ["grid_sim"]) for m in msgs]
-    t2 = time.perf_counter()
-    for raw in raws:
-        plant.verify("bess/node_9/setpoint", raw, "bess_ctrl_9")
-    t3 = time.perf_counter()
-    shutil.rmtree(directory)
-    return {"mac_plain_encode_us": round(1e6 * (t1 - t0) / n, 2), "mac_signed_encode_us": round(1e6 * (t2 - t1) / n, 2),
-            "mac_verify_us": round(1e6 * (t3 - t2) / n, 2)}
 
 
 def cpu_by_role(cpu: dict[str, float]) -> dict[str, float]:
@@ -169,7 +147,8 @@ def main() -> int:
                                                                                        strict=True)],
         # CPU seconds of every process over the whole run (start-up included), to see where a cost lands
         "day_cpu_s": cpu_by_role(day["cpu_s"]), "day_without_authentication_cpu_s": cpu_by_role(day_plain["cpu_s"]),
-        **mac_cost_us(),
+        # per packet, a tight loop (bench_tags.py): a setpoint (one tag), multipliers (three tags)
+        "tag_cost_us": measure_tags(20000),
         "iteration_ros_ms": round(per_iter_ros_ms, 3), "iteration_in_process_ms": round(per_iter_local_ms, 3),
         "dds_round_trip_ms": round(per_iter_ros_ms - per_iter_local_ms, 3),
         # the bare message pattern of one iteration (bench/floor.py), this run: what DDS alone costs
