@@ -11,13 +11,13 @@ beside each process's CPU seconds and the run's wall time.
 
 The tags' cost is the difference of ``encode`` and ``receive`` between a run with and one without
 authentication. ``--tag-calls`` also times the tag calls themselves (``Authenticator.sign``, ``verify``,
-``_tag``) and gives their share of all the run's CPU, measured inside one run (so a host that is slower
-or faster that minute scales both sides): at least the keyed hashes (``auth._tag``), at most everything
-signing and verifying do, their encoding and decoding included, which an unauthenticated run does too
-(``authentication_share_of_cpu``). Those timers sit inside ``encode`` and ``receive``, which then read
-one (sign) or two (verify, ``_tag``) timed calls dearer: 3-6 and 7-13 us a call in the nodes (two runs),
-as much as the tags themselves cost there or more. Compare ``encode`` and ``receive`` without
-``--tag-calls``.
+``_continued``, one tag's hash) and gives their share of all the run's CPU, measured inside one run (so a host
+that is slower or faster that minute scales both sides): at least the keyed hashes (``auth._continued``), at
+most everything signing and verifying do, their encoding and decoding included, which an unauthenticated run
+does too (``authentication_share_of_cpu``). Those timers sit inside ``encode`` and ``receive``, which then read
+the cost of their timers too (sign: one plus one per receiver; verify: two): 3-6 and 7-13
+us a call in the nodes (two runs, when verify timed the hash through a method of its own), as much as the tags
+themselves cost there or more. Compare ``encode`` and ``receive`` without ``--tag-calls``.
 
     PYTHONPATH=. .venv/bin/python bench/profile_ros.py [--first-period 600] [--periods 240] [--no-authentication]
         [--tag-calls]
@@ -44,7 +44,8 @@ WRAPPED = {
     "rclpy.publisher": [("Publisher", ("publish",), "")],
 }
 # the tags (authenticated runs, --tag-calls): signing (hash and encode), verifying (decode and hash), the hash alone
-TAG_CALLS = {"bess_msgs_py.auth": [("Authenticator", ("sign", "verify", "_tag"), "auth.")]}
+# (a class of None: the module's own function, ``_continued``: one tag's hash, called by sign and verify)
+TAG_CALLS = {"bess_msgs_py.auth": [("Authenticator", ("sign", "verify"), "auth."), (None, ("_continued",), "auth.")]}
 
 SITECUSTOMIZE = '''
 import atexit, importlib.machinery, os, sys, time
@@ -74,7 +75,7 @@ class _Finder:
             run(module)
             for cls, methods, prefix in WRAPPED[name]:
                 for method in methods:
-                    _wrap(getattr(module, cls), method, prefix + method)
+                    _wrap(module if cls is None else getattr(module, cls), method, prefix + method)
         spec.loader.exec_module = exec_module
         return spec
 
@@ -105,7 +106,7 @@ def authentication_share(totals: dict[str, dict[str, list[float]]], cpu_s: float
     def summed(*labels: str) -> float:
         return sum(calls[label][1] for calls in totals.values() for label in labels if label in calls)
 
-    return {"hashes": round(summed("auth._tag") / cpu_s, 4),
+    return {"hashes": round(summed("auth._continued") / cpu_s, 4),
             "sign_and_verify": round(summed("auth.sign", "auth.verify") / cpu_s, 4)}
 
 
