@@ -61,8 +61,8 @@ class Authenticator:
     # changes, and the dims tuple of one layout is one object (the CDR plans and the message layouts cache it)
     _started: dict[tuple[str, str], tuple[cdr.Dims, object]] = field(default_factory=dict, compare=False,
                                                                       repr=False)
-    # topic -> (dims, receivers, number of values, the frame's first piece, ((receiver's header state, the frame's
-    # piece after its tag), ...)) of its last packet
+    # topic -> (dims, receivers, the data's length in bytes, the frame's first piece, ((receiver's header state, the
+    # frame's piece after its tag), ...)) of its last packet
     _signing: dict[str, tuple] = field(default_factory=dict, compare=False, repr=False)
     _head: str = field(init=False, compare=False, repr=False)  # the label head of this node's tags in this run
 
@@ -119,11 +119,8 @@ class Authenticator:
     def sign(self, topic: str, dims: cdr.Dims, data: np.ndarray, receivers: list[str] | tuple[str, ...]) -> bytes:
         """The CDR bytes of the message with one tag per receiver: each tag's hex digits joined into the fixed
         bytes of :func:`cdr.tagged_frame`, the data after them (the frame and the receivers' header states of the
-        topic's last layout and receivers kept per topic).
-
-        Written for the nodes' packet rate: in a node, between two packets, the caches have gone cold, and every
-        Python call and buffer conversion then costs several microseconds; so the data are turned into bytes
-        once and each tag hashes those bytes."""
+        topic's last layout and receivers kept per topic). The data are made bytes once per packet and every tag
+        hashes those bytes (hashing the array through its buffer, once per receiver, cost more)."""
         payload = np.ascontiguousarray(data, dtype="<f8").tobytes()
         kept = self._signing.get(topic)
         if (kept is None or kept[0] is not dims or kept[2] != len(payload)
@@ -174,8 +171,7 @@ class Authenticator:
 
 def _continued(state: object, payload: bytes) -> bytes:
     """The hex digits of a tag: a copy of the link's keyed header state (``Authenticator._state``) continued
-    with the packet's float64 data as bytes (hashing the bytes, not the array: the array's buffer costs
-    microseconds more in a node, where the caches are cold)."""
+    with the packet's float64 data as bytes (little endian, as on the wire)."""
     tag = state.copy()  # type: ignore[attr-defined]
     tag.update(payload)
     return tag.hexdigest().encode()

@@ -174,8 +174,8 @@ def decode_tags(raw: bytes | bytearray | memoryview) -> tuple[ArrayView, tuple[T
 
 def decode_tag(raw: bytes | bytearray | memoryview, head: str) -> tuple[ArrayView, bytes | None, bytes]:
     """:func:`decode_tags`, but of the tags only the digits of the first one with label head ``head`` (None if
-    the message has none), and the float64 data's bytes: what a receiver checks (the tag covers those bytes),
-    without listing the tags of the others or copying the data out of the array."""
+    the message has none), and the float64 data's bytes as the message holds them: what a receiver checks (the
+    tag covers those bytes), without listing the tags of the others."""
     raw = bytes(raw) if not isinstance(raw, bytes) else raw
     plan = _plan_of(raw)
     if _trailing_tags(plan):
