@@ -8,6 +8,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -25,6 +26,7 @@ from ros_helpers import (
     wait_active,
 )
 
+from bess_dist_ctrl.analysis.progress import PERIOD_PROGRESS
 from bess_dist_ctrl.control.inprocess import run_day, run_static
 from bess_msgs_py.messages import PeriodSummary, Setpoint
 from grid_sim_node.battery import active_power_bounds
@@ -238,20 +240,38 @@ def test_a_stop_signal_stops_every_process_and_leaves_a_readable_bag(cfg, tmp_pa
     all take the run down cleanly: exit 128 + the signal's number, every child gone, the bag readable."""
     bag = tmp_path / "interrupted"
     proc = start_bringup(bag, "distributed", case="day", sigint_ignored=sigint_ignored)
-    end = time.monotonic() + 60
-    while not (bag / "metadata.yaml").exists() and not list(bag.glob("*.mcap")) and time.monotonic() < end:
-        time.sleep(0.2)
-    time.sleep(10.0 if sig == signal.SIGINT and not sigint_ignored else 5.0)  # well into the day case
+    # well into the day case: bringup's first progress line (a tenth of the day done), not a fixed sleep, which a
+    # slow host's start-up could outlast with no period closed yet
+    lines: list[str] = []
+    progressed = threading.Event()
+
+    def read_stderr() -> None:
+        for line in proc.stderr:
+            lines.append(line)
+            if line.startswith(PERIOD_PROGRESS):
+                progressed.set()
+
+    reader = threading.Thread(target=read_stderr, daemon=True)
+    reader.start()
+    if not progressed.wait(timeout=180):
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=120)
+        reader.join(timeout=10)
+        pytest.fail(f"no period progress from bringup in 180 s (exit {proc.returncode}):\n{''.join(lines)[-4000:]}")
     children = child_pids(proc.pid)
     proc.send_signal(sig)
     try:
-        _, err = proc.communicate(timeout=60)
+        proc.wait(timeout=60)
     except subprocess.TimeoutExpired:
         # let it end what it is doing (at the latest with the day), so that the next test starts on a quiet machine,
         # and show what bringup was doing meanwhile
-        _, err = proc.communicate(timeout=300)
-        log = "\n".join(line for line in err.splitlines() if "periods/s" not in line)  # without the progress lines
+        proc.wait(timeout=300)
+        reader.join(timeout=10)
+        log = "".join(line for line in lines if "periods/s" not in line)  # without the progress lines
         pytest.fail(f"bringup took more than 60 s to stop after {sig.name} (exit {proc.returncode}):\n{log[-4000:]}")
+    reader.join(timeout=10)
+    proc.stdout.close()
+    err = "".join(lines)
     assert proc.returncode == 128 + sig, err[-3000:]
     assert f"interrupted by {sig.name}" in err
     assert len(children) >= 9, children  # recorder, plant, seven controllers
