@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+RESEND_S = 2.0  # a warm-up iteration without progress for this long is sent again
 sys.path.insert(0, str(ROOT))
 
 from bess_msgs_py import cdr  # noqa: E402
@@ -206,7 +207,15 @@ def floor_iteration_ms(iterations: int = 3000, env: dict[str, str] | None = None
             time.sleep(0.05)
         time.sleep(1.0)  # discovery settles
         send(0)
-        executor.spin_until_future_complete(finished, timeout_sec=timeout_s)
+        # the first packets can still be lost while the last matches complete (graph counts can run ahead of the
+        # reliable writers' acknowledged matches); an iteration of the untimed warm-up that makes no progress in
+        # RESEND_S is sent again, a timed one never is (it would distort the figure)
+        end = time.monotonic() + timeout_s
+        while not finished.done() and time.monotonic() < end:
+            before = state["k"]
+            executor.spin_until_future_complete(finished, timeout_sec=RESEND_S)
+            if not finished.done() and state["k"] == before and before < warm:
+                send(before)
         if not finished.done():
             raise RuntimeError(f"floor: stuck at iteration {state['k']} after {timeout_s} s")
         return 1e3 * (state["t_end"] - state["t0"]) / iterations
