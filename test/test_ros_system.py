@@ -303,7 +303,8 @@ def test_none_mode_runs_the_whole_day_and_records_every_period(cfg, tmp_path):
     done = summary["period_done_s"]
     assert sorted(p for p, _ in done) == list(range(1440))
     seconds = [s for _, s in done]
-    assert seconds == sorted(seconds) and 0.0 <= seconds[0] and seconds[-1] <= summary["run_s"]
+    # run_s is rounded to 1 ms
+    assert seconds == sorted(seconds) and 0.0 <= seconds[0] and seconds[-1] <= summary["run_s"] + 5e-4
     assert summary["activated_at_s"] > 0.0
     summaries = [PeriodSummary.from_msg(m, "bag") for m in read_bag(bag)["/grid/period_summary"]]
     assert sorted(s.period for s in summaries) == list(range(1440))
